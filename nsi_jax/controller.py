@@ -59,6 +59,12 @@ class ControllerConfig:
       task_inertia_damping: λ in ``Λ = (J M⁻¹ Jᵀ + λ² I)⁻¹`` (feedforward and inertia-aware
         damping), keeps Λ finite at singular J; relative effect ~ λ²·|Λ| at regular postures.
       control_dt_s: control period for the rate limit [s]; None = the model timestep.
+      damping_update_steps: in a closed loop (``nsi_jax.sim.rollout``, the episode engine,
+        or :func:`control` given the step index), the inertia-aware damping matrices are
+        recomputed every this many control steps and held in between (10 = 100 Hz at 1 kHz):
+        they depend on the posture only, which moves little in 10 ms, and computing them (two
+        matrix square roots) costs about one physics step. 1 = every step. Single calls
+        without a step index (:func:`torque`, :func:`law`) always compute them fresh.
     """
 
     projector: str = "dynamic"
@@ -73,6 +79,7 @@ class ControllerConfig:
     projector_eps: float = nullspace.EPS_PROJECTOR
     task_inertia_damping: float = 1e-3
     control_dt_s: float | None = None
+    damping_update_steps: int = 10
 
     def __post_init__(self):
         for field, value, allowed in (
@@ -91,6 +98,9 @@ class ControllerConfig:
             v = getattr(self, field)
             if v is not None and not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{field}: must be a positive number or None, got {v!r}")
+        n = self.damping_update_steps
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ConfigError(f"damping_update_steps: must be an integer >= 1, got {n!r}")
         for field in ("projector_eps", "task_inertia_damping"):
             v = getattr(self, field)
             if not (np.isfinite(v) and v >= 0):
@@ -98,13 +108,26 @@ class ControllerConfig:
 
 
 class ControllerState(NamedTuple):
-    """Explicit controller state. ``tau_cmd``: (n,) last commanded torque τ − g [Nm | N]."""
+    """Explicit controller state.
+
+    Attributes:
+      tau_cmd: (n,) last commanded torque τ − g [Nm | N] (torque-rate limit).
+      D_task: (6, 6) [N s/m | Nm s/rad], D_null: (n, n) [Nm s/rad] damping matrices held
+        between updates (``ControllerConfig.damping_update_steps``).
+    """
 
     tau_cmd: jax.Array
+    D_task: jax.Array
+    D_null: jax.Array
 
     @staticmethod
     def zeros(robot: Robot) -> ControllerState:
-        return ControllerState(tau_cmd=jnp.zeros(robot.n, robot.dtype))
+        n = robot.n
+        return ControllerState(
+            tau_cmd=jnp.zeros(n, robot.dtype),
+            D_task=jnp.zeros((6, 6), robot.dtype),
+            D_null=jnp.zeros((n, n), robot.dtype),
+        )
 
 
 def _safe_norm(v: jax.Array) -> jax.Array:
@@ -160,6 +183,31 @@ def damping_matrices(
     return D_task, D_null
 
 
+def held_damping_matrices(
+    t: Terms,
+    gains: Gains,
+    config: ControllerConfig,
+    state: ControllerState | None,
+    step: jax.Array | None,
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`damping_matrices`, recomputed when ``step % damping_update_steps == 0`` and
+    otherwise taken from ``state``. Fresh every call when ``step`` or ``state`` is None, when
+    the update period is 1, or when no side uses inertia-aware damping (nothing to save).
+
+    ``step`` must be the same for every episode of a batch (a scan index, not a ``vmap``-ed
+    value): then the update is a real branch, and the held steps skip the computation.
+    """
+    inertia = "inertia" in (gains.task_damping, gains.null_damping)
+    n = config.damping_update_steps
+    if step is None or state is None or n == 1 or not inertia:
+        return damping_matrices(t, gains, config)
+    return jax.lax.cond(
+        step % n == 0,
+        lambda: damping_matrices(t, gains, config),
+        lambda: (state.D_task, state.D_null),
+    )
+
+
 def feedforward_force(
     t: Terms, target: Target, config: ControllerConfig, C_times: jax.Array | None
 ) -> jax.Array:
@@ -170,7 +218,7 @@ def feedforward_force(
     """
     LM = la.cholesky(0.5 * (t.M + t.M.T))
     Minv_Jt = la.cho_solve(LM, t.J.T)  # (n, 6)
-    A = t.J @ Minv_Jt
+    A = la.matmul(t.J, Minv_Jt)
     A = 0.5 * (A + A.T) + config.task_inertia_damping**2 * jnp.eye(6, dtype=A.dtype)
     LA = la.cholesky(A)
     v = Minv_Jt @ la.cho_solve(LA, target.xdot_world_ee)  # J̄ ẋ_d (n,)
@@ -195,10 +243,15 @@ def law(
     state: ControllerState | None = None,
     C_times: jax.Array | None = None,
     dt: float = 1e-3,
+    step: jax.Array | None = None,
 ) -> tuple[jax.Array, ControllerState]:
-    """The law on precomputed terms. Returns (τ (n,), new state). See the module docstring."""
+    """The law on precomputed terms. Returns (τ (n,), new state). See the module docstring.
+
+    ``step``: control step index (unbatched), for the held damping matrices
+    (:func:`held_damping_matrices`); None computes them fresh.
+    """
     x_err = task_error(t, target, config)
-    D_task, D_null = damping_matrices(t, gains, config)
+    D_task, D_null = held_damping_matrices(t, gains, config, state, step)
     F = -gains.K_task @ x_err - D_task @ (t.xdot_world_ee - target.xdot_world_ee)
     if config.feedforward:
         F = F + feedforward_force(t, target, config, C_times)
@@ -216,7 +269,7 @@ def law(
     if config.saturate:
         lim = jnp.asarray(torque_limits, tau.dtype)
         tau = jnp.clip(tau, -lim, lim)
-    return tau, ControllerState(tau_cmd=tau_cmd)
+    return tau, ControllerState(tau_cmd=tau_cmd, D_task=D_task, D_null=D_null)
 
 
 def control(
@@ -227,6 +280,7 @@ def control(
     state: ControllerState,
     config: ControllerConfig = ControllerConfig(),
     model: mjx.Model | None = None,
+    step: jax.Array | None = None,
 ) -> tuple[jax.Array, ControllerState]:
     """One controller step at the state in ``data`` (position and velocity stages run).
 
@@ -234,6 +288,9 @@ def control(
       robot: the robot (static). data: ``mjx.Data`` from :func:`nsi_jax.make_state` or
         :func:`nsi_jax.physics.prepare`. gains, target, state: pytrees. config: static options.
       model: model override (e.g. a randomized payload), default ``robot.mjx_model``.
+      step: control step index, the same for every episode of a batch (e.g. the scan index);
+        with it, inertia-aware damping is updated every ``config.damping_update_steps`` steps
+        and held in ``state`` in between. None: computed fresh.
 
     Returns:
       τ (n,) total joint torque [Nm | N] (gravity included if configured), new state.
@@ -244,7 +301,7 @@ def control(
         v = joint_velocity_for_feedforward(t, target, config)
         C_times = coriolis_times(robot, data, v, model=model)
     dt = robot.dt if config.control_dt_s is None else config.control_dt_s
-    return law(t, gains, target, config, robot.torque_limits, state, C_times, dt)
+    return law(t, gains, target, config, robot.torque_limits, state, C_times, dt, step)
 
 
 def torque(

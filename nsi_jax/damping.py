@@ -17,6 +17,8 @@ Three ways to get a damping matrix D from a stiffness K (all pure, one arm, any 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -25,28 +27,59 @@ from . import linalg as la
 _TINY = 1e-12
 
 
-@jax.custom_jvp
+# Eigenvalue spread λ_max/λ_min of the matrix that the square root resolves to the dtype's
+# precision (float32 cannot resolve wider spreads anyway). For natural frequencies this is
+# ω_max/ω_min ≤ 1e3 (float32) / 1e4 (float64). Wider spreads leave the smallest square roots
+# too small (the softest modes under-damped), never NaN.
+SQRTM_SPREAD = {jnp.dtype(jnp.float32): 1e6, jnp.dtype(jnp.float64): 1e8}
+
+
+@functools.cache
+def _newton_schulz_scalings(spread: float, tol: float) -> tuple[float, ...]:
+    """Static scaling factors α_k of the scaled Newton–Schulz iteration (Chen & Chow 2014).
+
+    The iteration is the Newton–Schulz sign iteration ``X ← ½ α X (3 − α² X²)`` applied to
+    ``[[0, A], [I, 0]]`` (whose sign is ``[[0, A^½], [A^-½, 0]]``). With the spectrum of X in
+    [l, 1], ``α = √(3 / (1 + l + l²))`` maps both ends to the same value, the new lower bound
+    ``l ← ½ α (3 − α²)``; α → 1 (plain Newton–Schulz) as l → 1. l₀ follows from the spread.
+    """
+    lo = (1.0 / (spread * 7.0**0.5)) ** 0.5  # ‖A‖_F ≤ √k λ_max, k ≤ 7 here
+    alphas = []
+    while 1.0 - lo > tol:
+        a = (3.0 / (1.0 + lo + lo * lo)) ** 0.5
+        alphas.append(a)
+        lo = 0.5 * a * (3.0 - a * a)
+    return (*alphas, 1.0)
+
+
 def spd_sqrtm(A: jax.Array) -> jax.Array:
     """Principal square root of a symmetric positive semi-definite matrix (k, k).
 
-    The JVP solves ``X dX + dX X = dA`` in the eigenbasis: ``dX'_ij = dA'_ij / (s_i + s_j)``,
-    finite for repeated eigenvalues (unlike differentiating ``eigh``); only an exactly singular
-    A (two zero eigenvalues) meets the ``_TINY`` floor in the denominator.
+    Scaled coupled Newton–Schulz iteration on ``A / c``, ``c = ‖A‖_F`` (every eigenvalue in
+    (0, 1]): ``T = ½ α (3I − α² Z Y)``, ``Y ← Y T``, ``Z ← T Z``; ``Y → (A/c)^½``,
+    ``Z → (A/c)^-½`` (Higham, "Functions of Matrices", 2008, §6.3 for the unscaled form).
+    Matrix products only — no eigenvectors — so it is fast under a large ``vmap``, and its
+    derivative (plain autodiff of the fixed iteration, a polynomial in A) is finite at repeated
+    eigenvalues (isotropic K) and at zero ones. 11 (float32) / 15 (float64) iterations reach
+    the dtype's precision for eigenvalue spreads up to :data:`SQRTM_SPREAD`.
     """
-    w, V = la.eigh_jacobi(A)
-    s = jnp.sqrt(jnp.maximum(w, 0.0))
-    return (V * s) @ V.T
+    k = A.shape[0]
+    dtype = jnp.dtype(A.dtype)
+    A = 0.5 * (A + A.T)
+    eye = jnp.eye(k, dtype=dtype)
+    c = jnp.sqrt(jnp.sum(A * A) + _TINY)
+    alphas = _newton_schulz_scalings(SQRTM_SPREAD.get(dtype, 1e8), float(jnp.finfo(dtype).eps))
 
+    def step(YZ, a):
+        Y, Z = YZ
+        T = (1.5 * a) * eye - (0.5 * a**3) * la.matmul(Z, Y)
+        return (la.matmul(Y, T), la.matmul(T, Z)), None
 
-@spd_sqrtm.defjvp
-def _spd_sqrtm_jvp(primals, tangents):
-    (A,), (dA,) = primals, tangents
-    w, V = la.eigh_jacobi(A)
-    s = jnp.sqrt(jnp.maximum(w, 0.0))
-    X = (V * s) @ V.T
-    dAp = V.T @ (0.5 * (dA + dA.T)) @ V
-    dXp = dAp / jnp.maximum(s[:, None] + s[None, :], _TINY)
-    return X, V @ dXp @ V.T
+    # a scan over the static factors (not unrolled): small graphs to compile, also for
+    # jacfwd/jacrev of the whole law
+    (Y, _), _ = jax.lax.scan(step, (A / c, eye), jnp.asarray(alphas, dtype))
+    Y = jnp.sqrt(c) * Y
+    return 0.5 * (Y + Y.T)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:
@@ -72,7 +105,7 @@ def inertia_damping(K: jax.Array, inertia: jax.Array, zeta: jax.Array) -> jax.Ar
     """
     F = la.cholesky(0.5 * (inertia + inertia.T))
     B = la.solve_lower(F, la.solve_lower(F, K).T)  # F⁻¹ K F⁻ᵀ
-    D1 = 2.0 * F @ spd_sqrtm(B) @ F.T
+    D1 = 2.0 * la.matmul(la.matmul(F, spd_sqrtm(B)), F.T)
     return _ratio_scaling(0.5 * (D1 + D1.T), zeta)
 
 
@@ -85,7 +118,7 @@ def inertia_damping_from_inverse(
     ``D₁ = 2 L⁻ᵀ sqrtm(Lᵀ K L) L⁻¹`` (triangular solves; Λ itself is never formed).
     """
     L = la.cholesky(0.5 * (inertia_inv + inertia_inv.T))
-    S = spd_sqrtm(L.T @ K @ L)
+    S = spd_sqrtm(la.matmul(la.matmul(L.T, K), L))
     X = la.solve_lower_t(L, S)  # L⁻ᵀ S
     D1 = 2.0 * la.solve_lower_t(L, X.T).T  # (L⁻ᵀ (L⁻ᵀ S)ᵀ)ᵀ = L⁻ᵀ S L⁻¹
     return _ratio_scaling(0.5 * (D1 + D1.T), zeta)
@@ -93,5 +126,5 @@ def inertia_damping_from_inverse(
 
 def task_inverse_inertia(J: jax.Array, M: jax.Array, damping: float = 0.0) -> jax.Array:
     """``J M⁻¹ Jᵀ + damping² I`` (6, 6) by a Cholesky solve with M."""
-    A = J @ la.spd_solve(M, J.T)
+    A = la.matmul(J, la.spd_solve(M, J.T))
     return 0.5 * (A + A.T) + jnp.square(damping) * jnp.eye(J.shape[0], dtype=J.dtype)

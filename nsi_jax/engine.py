@@ -25,7 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import linalg as la
-from . import metrics, physics, rotations
+from . import metrics, nullspace, physics, rotations
 from ._mjx import mjx
 from .controller import ControllerConfig, ControllerState, joint_velocity_for_feedforward, law
 from .dynamics import coriolis_times, gravity_torque, make_state, terms
@@ -147,8 +147,17 @@ def _measured_terms(t, ep: Episodes, spec: EpisodeSpec, step):
 
 
 def _null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
-    """Kinematic null-space component (I − J⁺J) dq [rad]."""
-    JJt = J @ J.T + 1e-9 * jnp.eye(J.shape[0], dtype=J.dtype)
+    """Kinematic null-space component (I − J⁺J) dq [rad].
+
+    One redundant DOF (r = 1): projection on the cofactor vector z (J z = 0), the same z the
+    controller's default basis computes (shared by XLA); otherwise through J Jᵀ.
+    """
+    m, n = J.shape
+    if n - m == 1:
+        z = nullspace.basis_cofactor(J)[0]
+        zz = jnp.sum(z * z)
+        return z * (jnp.dot(z, dq) / jnp.where(zz > 0, zz, 1.0))
+    JJt = la.matmul(J, J.T) + 1e-9 * jnp.eye(m, dtype=J.dtype)
     return dq - J.T @ la.spd_solve(JJt, J @ dq)
 
 
@@ -196,7 +205,7 @@ def episode_fn(
                 C_times = coriolis_times(
                     robot, d, joint_velocity_for_feedforward(tm, target, cfg), model=m
                 )
-            tau, cs_new = law(tm, gains, target, cfg, limits, cs, C_times, dt)
+            tau, cs_new = law(tm, gains, target, cfg, limits, cs, C_times, dt, step)
             buf = buf.at[step % L].set(tau)
             tau_applied = buf[(step - ep.delay) % L]
             friction = -ep.friction_Nm * jnp.tanh(t.qdot / 0.01)
@@ -238,7 +247,14 @@ def episode_fn(
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)
-            d = jax.tree.map(lambda old, new: jnp.where(keep, old, new), d, d_new)
+            # only the state is frozen: every other field is recomputed from it by prepare()
+            d = d_new.replace(
+                qpos=jnp.where(keep, d.qpos, d_new.qpos),
+                qvel=jnp.where(keep, d.qvel, d_new.qvel),
+                act=jnp.where(keep, d.act, d_new.act),
+                qacc_warmstart=jnp.where(keep, d.qacc_warmstart, d_new.qacc_warmstart),
+                time=jnp.where(keep, d.time, d_new.time),
+            )
             cs = jax.tree.map(lambda old, new: jnp.where(keep, old, new), cs, cs_new)
             env = jnp.where(counted, jnp.stack([jnp.linalg.norm(e_p), jnp.linalg.norm(e_r)]), 0.0)
             return (d, cs, buf, tau_m, acc, bad | now_bad, bad_step), env

@@ -18,32 +18,65 @@ import jax
 import jax.numpy as jnp
 
 
+def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a @ b`` for small matrices, a (k, m), b (m, l), as a sum of m outer products.
+
+    Under a large ``vmap``, XLA CPU runs a batched ``dot`` of 7×7 matrices as one small GEMM per
+    batch element (about 1.6 µs each at batch 1024, measured); the same product as m fused
+    multiply-adds over the batch costs about 0.05 µs. Use this for matrix-matrix products in
+    the controller's hot path (matrix-vector products are fine as ``@``).
+    """
+    out = a[:, 0, None] * b[None, 0, :]
+    for j in range(1, a.shape[1]):
+        out = out + a[:, j, None] * b[None, j, :]
+    return out
+
+
 def cholesky(A: jax.Array) -> jax.Array:
-    """Lower-triangular L with ``A = L Lᵀ`` for SPD ``A`` (k, k) (column-by-column)."""
+    """Lower-triangular L with ``A = L Lᵀ`` for SPD ``A`` (k, k).
+
+    Written entry by entry (each entry a scalar under ``vmap``, i.e. a batch vector), so the
+    whole factorization fuses into elementwise loops: no per-column updates of a (k, k) array.
+    """
     k = A.shape[0]
-    L = jnp.zeros_like(A)
+    L = [[None] * k for _ in range(k)]
+    zero = jnp.zeros((), A.dtype)
     for j in range(k):
-        v = A[j:, j] - L[j:, :j] @ L[j, :j]
-        L = L.at[j:, j].set(v / jnp.sqrt(v[0]))
-    return L
+        d = A[j, j]
+        for m in range(j):
+            d = d - L[j][m] * L[j][m]
+        L[j][j] = jnp.sqrt(d)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, k):
+            v = A[i, j]
+            for m in range(j):
+                v = v - L[i][m] * L[j][m]
+            L[i][j] = v * inv
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(k)]) for i in range(k)])
 
 
 def solve_lower(L: jax.Array, b: jax.Array) -> jax.Array:
-    """x with ``L x = b``; L (k, k) lower triangular, b (k,) or (k, m)."""
+    """x with ``L x = b``; L (k, k) lower triangular, b (k,) or (k, m) (row by row)."""
     k = L.shape[0]
-    x = jnp.zeros_like(b)
+    x = []
     for i in range(k):
-        x = x.at[i].set((b[i] - L[i, :i] @ x[:i]) / L[i, i])
-    return x
+        v = b[i]
+        for j in range(i):
+            v = v - L[i, j] * x[j]
+        x.append(v / L[i, i])
+    return jnp.stack(x)
 
 
 def solve_lower_t(L: jax.Array, b: jax.Array) -> jax.Array:
-    """x with ``Lᵀ x = b``; L (k, k) lower triangular, b (k,) or (k, m)."""
+    """x with ``Lᵀ x = b``; L (k, k) lower triangular, b (k,) or (k, m) (row by row)."""
     k = L.shape[0]
-    x = jnp.zeros_like(b)
+    x = [None] * k
     for i in reversed(range(k)):
-        x = x.at[i].set((b[i] - L[i + 1 :, i] @ x[i + 1 :]) / L[i, i])
-    return x
+        v = b[i]
+        for j in range(i + 1, k):
+            v = v - L[j, i] * x[j]
+        x[i] = v / L[i, i]
+    return jnp.stack(x)
 
 
 def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:

@@ -485,10 +485,10 @@ def _damped_projector(Z: jax.Array, W: jax.Array, eps: float) -> jax.Array:
     r, n = Z.shape
     if r == 0:
         return jnp.zeros((n, n), Z.dtype)
-    WZt = W @ Z.T  # (n, r)
-    G = Z @ WZt
+    WZt = la.matmul(W, Z.T)  # (n, r)
+    G = la.matmul(Z, WZt)
     G = 0.5 * (G + G.T) + (eps * jnp.trace(W) / n) * jnp.eye(r, dtype=Z.dtype)
-    return WZt @ la.spd_solve(G, Z)
+    return la.matmul(WZt, la.spd_solve(G, Z))
 
 
 def projector_kinematic(Z: jax.Array, eps: float = EPS_PROJECTOR) -> jax.Array:
@@ -561,7 +561,7 @@ def task_inertia(J: jax.Array, M: jax.Array, damping: float = 0.0) -> jax.Array:
       Λ of shape (m, m), SPD [kg, kg m²].
     """
     m = J.shape[0]
-    A = J @ la.spd_solve(M, J.T)
+    A = la.matmul(J, la.spd_solve(M, J.T))
     A = 0.5 * (A + A.T) + jnp.square(damping) * jnp.eye(m, dtype=J.dtype)
     Lam = la.spd_solve(A, jnp.eye(m, dtype=J.dtype))
     return 0.5 * (Lam + Lam.T)
@@ -578,4 +578,4 @@ def dynamically_consistent_inverse(J: jax.Array, M: jax.Array, Lam: jax.Array) -
     Returns:
       J̄ of shape (n, m); ``J J̄ = I`` when Λ is undamped.
     """
-    return la.spd_solve(M, J.T) @ Lam
+    return la.matmul(la.spd_solve(M, J.T), Lam)

@@ -97,7 +97,7 @@ def rollout(
         d, s = carry
         d = physics.prepare(m, d)
         target = target_fn(k)
-        tau, s = control(robot, d, gains, target, s, config, model=m)
+        tau, s = control(robot, d, gains, target, s, config, model=m, step=k)
         xfrc = None if xfrc_fn is None else xfrc_fn(k, d)
         rec = record(robot, d, target, tau)
         d = physics.finish(m, d, tau, xfrc)

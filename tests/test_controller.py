@@ -306,7 +306,12 @@ def evaluate_fn(robot_id: str):
                 out["tau"][name] = law(t, gains[gk], target, cfg, robot.torque_limits)[0]
         if robot_id == "panda":
             out["rate"] = nsi_jax.control(
-                robot, d, gains["absolute"], target, ControllerState(tau_prev), RATE_CFG
+                robot,
+                d,
+                gains["absolute"],
+                target,
+                ControllerState.zeros(robot)._replace(tau_cmd=tau_prev),
+                RATE_CFG,
             )
         return out
 
@@ -879,11 +884,50 @@ def test_jit_batched_sizes():
         ({"torque_rate_limit_Nm_per_s": float("nan")}, "torque_rate_limit_Nm_per_s"),
         ({"max_position_error_m": 0.0}, "max_position_error_m"),
         ({"projector_eps": -1e-3}, "projector_eps"),
+        ({"damping_update_steps": 0}, "damping_update_steps"),
+        ({"damping_update_steps": 2.5}, "damping_update_steps"),
+        ({"damping_update_steps": True}, "damping_update_steps"),
     ],
 )
 def test_config_errors(kwargs, field):
     with pytest.raises(ConfigError, match=rf"^{field}:"):
         ControllerConfig(**kwargs)
+
+
+def test_held_damping_matrices():
+    """Inertia-aware damping is recomputed at steps that are multiples of
+    damping_update_steps and taken from the state otherwise; batched states with one unbatched
+    step index work under vmap (the engine's case). Exact: the same function on the same
+    inputs (held) or a copy of the state (1e-6 relative for the fresh case under vmap, float32
+    batch-vs-single rounding)."""
+    from nsi_jax.controller import damping_matrices, held_damping_matrices
+    from nsi_jax.dynamics import terms
+
+    with x64_off():
+        robot = get_robot("panda")
+        q, qd = random_states(robot, 3, seed=5)
+        t = jax.jit(jax.vmap(lambda q, qd: terms(robot, nsi_jax.make_state(robot, q, qd))))(
+            jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32)
+        )
+        gains = Gains.default(robot)
+        cfg = ControllerConfig(damping_update_steps=4)
+        state = ControllerState.zeros(robot)._replace(
+            D_task=jnp.full((6, 6), 7.0), D_null=jnp.full((robot.n, robot.n), 3.0)
+        )
+        held = jax.jit(
+            jax.vmap(lambda t, s: held_damping_matrices(t, gains, cfg, state, s), in_axes=(0, None))
+        )
+        fresh = jax.jit(jax.vmap(lambda t: damping_matrices(t, gains, cfg)))(t)
+        for step in (0, 4, 8):
+            for a, b in zip(held(t, jnp.int32(step)), fresh, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+        for step in (1, 3, 6):
+            D_task, D_null = held(t, jnp.int32(step))
+            assert np.all(np.asarray(D_task) == 7.0) and np.all(np.asarray(D_null) == 3.0)
+        # unit-mass damping on both sides: nothing to hold, always fresh
+        um = dataclasses.replace(gains, task_damping="unit_mass", null_damping="unit_mass")
+        b = jax.jit(lambda t: held_damping_matrices(t, um, cfg, state, jnp.int32(3)))(t)
+        assert not np.any(np.asarray(b[0]) == 7.0)
 
 
 def test_torque_rejects_rate_limit():

@@ -13,6 +13,7 @@ import pytest
 from jax.test_util import check_grads
 
 from nsi_jax import damping as dmp
+from nsi_jax import linalg as la
 
 
 @pytest.fixture(autouse=True)
@@ -104,7 +105,8 @@ def test_spd_sqrtm_gradients(name):
     # so central differences with eps = 1e-6 have error ~eps² ≈ 1e-12 plus rounding
     # ~1e-16/eps ≈ 1e-10; atol = rtol = 1e-7 is loose but would catch a wrong derivative.
     check_grads(f_sym, (S,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-7, rtol=1e-7)
-    # the JVP solves the Sylvester equation X dX + dX X = dA (independent of eigenvectors)
+    # the derivative satisfies the Sylvester equation X dX + dX X = dA (the derivative of the
+    # converged iteration; independent of eigenvectors)
     rng = np.random.default_rng(3)
     dS = rng.standard_normal(A.shape)
     X, dX = jax.jvp(f_sym, (S,), (jnp.asarray(dS),))
@@ -129,6 +131,62 @@ def test_spd_sqrtm_repeated_exact_values():
         rtol=0,
         atol=1e-14,
     )
+
+
+def _spd_with_spread(k: int, spread: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(A, sqrtm(A)) with eigenvalues log-spaced over [1/spread, 1] and random eigenvectors."""
+    Q, _ = np.linalg.qr(np.random.default_rng(seed).standard_normal((k, k)))
+    w = np.logspace(0.0, -np.log10(spread), k)
+    return (Q * w) @ Q.T, (Q * np.sqrt(w)) @ Q.T
+
+
+@pytest.mark.parametrize("spread", [1.0, 1e2, 1e4, 1e6, 1e8])
+def test_spd_sqrtm_eigenvalue_spread_float64(spread):
+    # the scaled Newton-Schulz iteration is designed for spreads up to SQRTM_SPREAD (1e8 in
+    # float64); measured errors ~2e-14 at 1e6. 1e-11 of max|X| leaves room for 1e8 (the smallest
+    # eigenvalue, 1e-8, is resolved to ~1e-16/1e-8 relative in A, ~1e-12 in X).
+    for k in (6, 7):
+        A, X_ref = _spd_with_spread(k, spread, seed=k)
+        assert rel(spd_sqrtm(jnp.asarray(A)), X_ref) < 1e-11
+
+
+@pytest.mark.parametrize("spread", [1.0, 1e3, 1e6])
+def test_spd_sqrtm_eigenvalue_spread_float32(spread):
+    # float32, spreads up to 1e6: float32 rounding of A (6e-8 of max|A|) limits X to ~1e-6 of
+    # max|X| for the softest mode; tolerance 2e-5 of max|X|.
+    with jax.enable_x64(False):
+        for k in (6, 7):
+            A, X_ref = _spd_with_spread(k, spread, seed=k)
+            X = dmp.spd_sqrtm(jnp.asarray(A, jnp.float32))
+            assert X.dtype == jnp.float32
+            assert rel(X, X_ref) < 2e-5
+
+
+def test_spd_sqrtm_beyond_design_spread_and_singular():
+    # wider than designed (1e12) or exactly singular (PSD): finite values and finite
+    # gradients, still symmetric; the largest roots stay accurate (1e-9 relative)
+    A, X_ref = _spd_with_spread(7, 1e12, seed=3)
+    X = np.asarray(spd_sqrtm(jnp.asarray(A)))
+    assert np.all(np.isfinite(X)) and rel(X, X.T) < 1e-14
+    assert rel(X, X_ref) < 1e-5  # only the softest modes are off, by at most ~1e-6 absolute
+    P = np.diag([1.0, 1.0, 0.0])  # rank 2: sqrt(0) = 0
+    np.testing.assert_allclose(spd_sqrtm(jnp.asarray(P)), P, rtol=0, atol=1e-14)
+    jf, jr = (np.asarray(x) for x in f_sym_jacs(jnp.asarray(P / 2.0)))
+    assert np.all(np.isfinite(jf)) and np.all(np.isfinite(jr))
+
+
+def test_small_linear_algebra_matches_numpy():
+    # la.matmul / cholesky / triangular solves vs numpy, float64 rounding (1e-13 relative)
+    rng = np.random.default_rng(7)
+    a, b = rng.standard_normal((6, 7)), rng.standard_normal((7, 5))
+    assert rel(jax.jit(la.matmul)(a, b), a @ b) < 1e-13
+    A = random_spd(7, seed=8)
+    L = np.asarray(jax.jit(la.cholesky)(jnp.asarray(A)))
+    assert rel(L, np.linalg.cholesky(A)) < 1e-13
+    B = rng.standard_normal((7, 3))
+    assert rel(jax.jit(la.solve_lower)(L, B), np.linalg.solve(L, B)) < 1e-13
+    assert rel(jax.jit(la.solve_lower_t)(L, B[:, 0]), np.linalg.solve(L.T, B[:, 0])) < 1e-13
+    assert rel(jax.jit(la.spd_solve)(A, B), np.linalg.solve(A, B)) < 1e-12
 
 
 # ---- inertia-aware damping ---------------------------------------------------------------------
@@ -254,10 +312,11 @@ def test_inertia_damping_gradients_finite(name):
     for a, b in zip(jf, jr, strict=True):
         a, b = np.asarray(a), np.asarray(b)
         assert np.all(np.isfinite(a)) and np.all(np.isfinite(b))
-        # forward and reverse mode agree (same linear map): 1e-9 of the largest entry of the
-        # whole Jacobian (at a zero stiffness entry dD/dK is ~1e12, from the 1e-12 floor of
-        # spd_sqrtm's JVP, and its rounding shows up in the other blocks)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * max(big, 1.0))
+        # forward and reverse mode agree (same linear map): 1e-7 of the largest entry of the
+        # whole Jacobian. At a zero stiffness entry the exact dD/dK is infinite (d√k/dk at 0);
+        # the fixed iteration gives a finite ~3e4, a degree-~3^12 polynomial's derivative that
+        # forward and reverse mode round differently (measured 1e-8 of the largest entry).
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-7 * max(big, 1.0))
     if name in ("generic", "isotropic", "proportional"):
         # smooth there (sqrt of an SPD matrix): central differences, eps = 1e-6, K ~ 10 and
         # D ~ 1: error ~1e-9 absolute; atol = rtol = 1e-6.

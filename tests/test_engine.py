@@ -153,3 +153,26 @@ def test_two_devices_equal_one(tmp_path, results):
     # float32 rotation matrices resolves ~1e-7 rad near zero, hence atol 1e-6 (m | rad)
     np.testing.assert_allclose(z["two_env"], z["one_env"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(z["one"], results[4].metrics.rms_pos_m, rtol=1e-5, atol=1e-7)
+
+
+def test_held_damping_changes_little(panda, results):
+    """The default ControllerConfig holds the inertia-aware damping matrices for 10 steps
+    (10 ms); recomputing them every step changes the episode metrics by little. Measured:
+    position RMS / peak 0.02 %, null-space RMS 0.17 %, peak torque 0.36 %, peak torque rate
+    0.59 %; tolerances about 10x that (torque rates and peaks are single-step maxima, the most
+    sensitive)."""
+    gains = nsi_jax.Gains.default(panda)
+    every = nsi_jax.ControllerConfig(damping_update_steps=1)
+    exact = engine.simulate(panda, gains, SPEC, jax.random.key(7), N, config=every, chunk_size=4)
+    held = results[4].metrics
+    for name, tol in (
+        ("rms_pos_m", 0.005),
+        ("peak_pos_m", 0.005),
+        ("rms_null_rad", 0.02),
+        ("peak_tau_Nm", 0.02),
+        ("peak_tau_rate_Nm_s", 0.05),
+    ):
+        a, b = np.asarray(getattr(held, name)), np.asarray(getattr(exact.metrics, name))
+        dev = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-9))
+        print(f"{name}: max relative difference held vs every step {dev:.2e}")
+        assert dev < tol, name

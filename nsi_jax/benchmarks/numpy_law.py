@@ -165,9 +165,18 @@ class NumpyLaw:
         D1 = F @ _sqrtm_spd(Finv @ self.K_null @ Finv.T) @ F.T  # M-critical damping / 2
         return self.null_ratio * (D1 + D1.T)
 
-    def torque(self, d: mujoco.MjData) -> np.ndarray:
+    def _damping(self, A: np.ndarray, M: np.ndarray, step: int | None):
+        """(D_task, D_null); with ``step``, updated every ``config.damping_update_steps``
+        steps and held in between, as nsi_jax does in a closed loop."""
+        n = self.config.damping_update_steps
+        if step is None or n == 1 or not hasattr(self, "_held") or step % n == 0:
+            self._held = (self._task_damping(A), self._null_damping(M))
+        return self._held
+
+    def torque(self, d: mujoco.MjData, step: int | None = None) -> np.ndarray:
         """τ (n,) at the state in ``d`` (position and velocity stages already run, e.g. by
-        ``mj_step1`` or ``mj_forward``)."""
+        ``mj_step1`` or ``mj_forward``). ``step``: control step index, for held damping
+        matrices (see ``ControllerConfig.damping_update_steps``); None computes them fresh."""
         cfg = self.config
         M = full_m(self.m, d, self.M)
         M = 0.5 * (M + M.T)
@@ -184,8 +193,9 @@ class NumpyLaw:
         Minv_Jt = np.linalg.solve(M, J.T)  # (n, 6)
         A = J @ Minv_Jt
         A = 0.5 * (A + A.T)
-        F = -self.K_task @ x_err - self._task_damping(A) @ (xdot - self.xdot_d)
-        tau0 = -self.K_null @ (q - self.q_null) - self._null_damping(M) @ qdot
+        D_task, D_null = self._damping(A, M, step)
+        F = -self.K_task @ x_err - D_task @ (xdot - self.xdot_d)
+        tau0 = -self.K_null @ (q - self.q_null) - D_null @ qdot
         if cfg.projector == "dynamic":  # Khatib: P τ0 = τ0 − Jᵀ Λ J M⁻¹ τ0
             Ptau0 = tau0 - J.T @ np.linalg.solve(A, Minv_Jt.T @ tau0)
         elif cfg.projector == "kinematic":  # I − J⁺ J
@@ -238,7 +248,7 @@ def run_closed_loop(
         if k == warmup:
             t0 = time.perf_counter()
         mujoco.mj_step1(m, d)
-        d.qfrc_applied[:] = law.torque(d)
+        d.qfrc_applied[:] = law.torque(d, step=k)
         rel = k - push_onset
         s = np.sin(np.pi * (rel + 0.5) / push_steps) if 0 <= rel < push_steps else 0.0
         d.xfrc_applied[body, :3] = s * force

@@ -5,14 +5,16 @@
 On the Panda (float32 JAX, float64 numpy), all in this process:
 
 (a) ``engine.simulate``: the full null-space impedance law with the default gains (inertia-aware
-    damping), hold target, one random push per episode, metrics and envelope accumulation;
+    damping, its matrices updated every 10 steps as ``ControllerConfig`` does by default),
+    hold target, one random push per episode, metrics and envelope accumulation;
     batch = ``--batch``, chunk = ``--chunk-size`` (default: the batch), ``--steps`` control
-    steps of 1 ms. The second call is timed; compile (trace + XLA) is the first call minus the
-    second. It runs in a child process: if it does not finish within ``--timeout`` seconds (the
-    XLA CPU runtime can hang at large chunks, see performance.md), it is retried at
-    ``--fallback-chunk`` and the table says so.
+    steps of 1 ms.
 (b) raw physics: ``jit(vmap(lax.scan(mjx.step)))`` with gravity compensation only
     (τ = g(q) via ``qfrc_applied``, g from the previous step's position stage), same batch/steps.
+    (a) and (b) are compiled (first call; compile = first call − median warm call), then timed
+    in ``--repeats`` back-to-back pairs in one child process; a/b is the median of the pair
+    ratios. If the child does not finish within ``--timeout`` seconds it is retried with (a)
+    at ``--fallback-chunk`` and the table says so.
 (c) the practitioner's loop (:mod:`nsi_jax.benchmarks.numpy_law`): the same law, same gains,
     numpy + MuJoCo C, one thread, ``--numpy-steps`` timed steps, extrapolated.
     (c') the same loop with unit-mass damping (no eigh per step: a cheaper law), for reference.
@@ -32,10 +34,12 @@ import dataclasses
 import multiprocessing as mp
 import os
 import queue
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -45,60 +49,24 @@ import nsi_jax
 from nsi_jax import engine
 from nsi_jax._mjx import mjx
 from nsi_jax.benchmarks import numpy_law
-from nsi_jax.benchmarks._timing import time_call
 from nsi_jax.dynamics import gravity_torque, make_state
 from nsi_jax.episodes import EpisodeSpec, TimingSpec
 
 
-def closed_loop(
-    robot, gains, batch: int, chunk: int, steps: int, repeats: int
-) -> tuple[float, float]:
-    """(a): (env-steps/s of a warm call, compile seconds = first call − warm call)."""
+def closed_loop_fn(robot, gains, batch: int, chunk: int, steps: int) -> Callable[[], object]:
+    """(a): one call of ``engine.simulate`` over ``batch`` episodes of ``steps`` steps."""
     spec = EpisodeSpec(timing=TimingSpec(duration_s=steps * 1e-3, control_dt_s=1e-3))
     key = jax.random.key(0)
 
     def run():
         return engine.simulate(robot, gains, spec, key, batch, chunk_size=chunk).metrics.diverged
 
-    first, warm = time_call(run, repeats=repeats)
-    return batch * steps / warm, first - warm
+    return run
 
 
-def bench_gains(robot, damping: str) -> nsi_jax.Gains:
-    """The default gains, with damping mode ``damping`` ("inertia" = the default) on both sides."""
-    g = nsi_jax.Gains.default(robot)
-    return dataclasses.replace(g, task_damping=damping, null_damping=damping)
-
-
-def _closed_loop_child(batch, chunk, steps, repeats, damping, out) -> None:
-    robot = nsi_jax.load_robot("panda")
-    out.put(closed_loop(robot, bench_gains(robot, damping), batch, chunk, steps, repeats))
-
-
-def closed_loop_guarded(
-    batch: int, chunk: int, steps: int, repeats: int, timeout: float, damping: str = "inertia"
-) -> tuple[float, float] | None:
-    """:func:`closed_loop` in a spawned child; None if it did not finish within ``timeout``."""
-    ctx = mp.get_context("spawn")
-    out = ctx.Queue()
-    proc = ctx.Process(
-        target=_closed_loop_child,
-        args=(batch, chunk, steps, repeats, damping, out),
-        daemon=True,
-    )
-    proc.start()
-    try:
-        return out.get(timeout=timeout)
-    except queue.Empty:
-        return None
-    finally:
-        if proc.is_alive():
-            proc.kill()
-        proc.join()
-
-
-def raw_physics(robot, batch: int, steps: int, repeats: int) -> tuple[float, float]:
-    """(b): (env-steps/s, compile seconds) of ``mjx.step`` with τ = g only."""
+def raw_physics_fn(robot, batch: int, steps: int) -> Callable[[], object]:
+    """(b): ``jit(vmap(lax.scan(mjx.step)))`` with τ = g only (g from the position stage of the
+    previous step), same batch and steps."""
     m = robot.mjx_model
 
     def rollout(q):
@@ -114,8 +82,69 @@ def raw_physics(robot, batch: int, steps: int, repeats: int) -> tuple[float, flo
     f = jax.jit(jax.vmap(rollout))
     rng = np.random.default_rng(0)
     q = jnp.asarray(robot.q0 + 0.05 * rng.standard_normal((batch, robot.n)), robot.dtype)
-    first, warm = time_call(lambda: f(q), repeats=repeats)
-    return batch * steps / warm, first - warm
+    return lambda: f(q)
+
+
+def bench_gains(robot, damping: str) -> nsi_jax.Gains:
+    """The default gains, with damping mode ``damping`` ("inertia" = the default) on both sides."""
+    g = nsi_jax.Gains.default(robot)
+    return dataclasses.replace(g, task_damping=damping, null_damping=damping)
+
+
+def _seconds(fn) -> float:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    return time.perf_counter() - t0
+
+
+def paired_timing(fa, fb, repeats: int) -> dict:
+    """Compile both, then time warm calls of ``fa`` and ``fb`` back to back ``repeats`` times.
+
+    Returns first-call and median warm seconds of each and the median of the per-pair time
+    ratios t_b / t_a (= rate a / rate b): on a shared machine the load drifts between calls,
+    and a ratio of calls made seconds apart is steadier than a ratio of separate medians.
+    """
+    first_a, first_b = _seconds(fa), _seconds(fb)
+    ta, tb = [], []
+    for _ in range(repeats):
+        ta.append(_seconds(fa))
+        tb.append(_seconds(fb))
+    return {
+        "first_a": first_a,
+        "first_b": first_b,
+        "warm_a": statistics.median(ta),
+        "warm_b": statistics.median(tb),
+        "ratio_ab": statistics.median(y / x for x, y in zip(ta, tb, strict=True)),
+    }
+
+
+def _ab_child(batch, chunk, steps, repeats, damping, out) -> None:
+    robot = nsi_jax.load_robot("panda")
+    fa = closed_loop_fn(robot, bench_gains(robot, damping), batch, chunk, steps)
+    out.put(paired_timing(fa, raw_physics_fn(robot, batch, steps), repeats))
+
+
+def closed_loop_guarded(
+    batch: int, chunk: int, steps: int, repeats: int, timeout: float, damping: str = "inertia"
+) -> dict | None:
+    """(a) and (b) timed in pairs (:func:`paired_timing`) in a spawned child; None if it did
+    not finish within ``timeout``."""
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    proc = ctx.Process(
+        target=_ab_child,
+        args=(batch, chunk, steps, repeats, damping, out),
+        daemon=True,
+    )
+    proc.start()
+    try:
+        return out.get(timeout=timeout)
+    except queue.Empty:
+        return None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
 
 
 def numpy_loop(robot, gains, steps: int) -> float:
@@ -179,7 +208,7 @@ def main(argv=None) -> int:
         default="inertia",
         help="damping mode of the gains in (a) and (c) (default: inertia, the default gains)",
     )
-    p.add_argument("--repeats", type=int, default=1, help="warm calls timed (median)")
+    p.add_argument("--repeats", type=int, default=3, help="warm (a), (b) pairs timed (median)")
     p.add_argument("--memory-episodes", type=int, default=4096)
     p.add_argument("--memory-duration", type=float, default=2.0)
     p.add_argument("--memory-chunk-size", type=int, default=256)
@@ -209,16 +238,16 @@ def main(argv=None) -> int:
         if res is None:
             print(f"  (a) chunk {chunk} did not finish either; giving up", flush=True)
             return 1
-    rate_a, comp_a = res
+    work = a.batch * a.steps
+    rate_a, comp_a = work / res["warm_a"], res["first_a"] - res["warm_a"]
+    rate_b, comp_b = work / res["warm_b"], res["first_b"] - res["warm_b"]
     note += f"chunk {chunk}"
     print(f"  (a) measured: {rate_a:,.0f} env-steps/s ({note})", flush=True)
-    rate_b, comp_b = raw_physics(robot, a.batch, a.steps, a.repeats)
     print(f"  (b) measured: {rate_b:,.0f} env-steps/s", flush=True)
     rate_c = numpy_loop(robot, gains, a.numpy_steps)
     rate_c2 = None
     if a.damping == "inertia":
         rate_c2 = numpy_loop(robot, bench_gains(robot, "unit_mass"), a.numpy_steps)
-    work = a.batch * a.steps
 
     rows = [
         (f"(a) nsi_jax closed loop, simulate, chunk {chunk}", rate_a, comp_a),
@@ -232,10 +261,13 @@ def main(argv=None) -> int:
     for name, rate, comp in rows:
         c = "-" if comp is None else f"{comp:.1f}"
         print(f"{name:<44}{rate:>13,.0f}{work / rate:>13.1f}{c:>13}")
-    ac, ab = rate_a / rate_c, rate_a / rate_b
+    ac, ab = rate_a / rate_c, res["ratio_ab"]
     ok = lambda x, t: "ok" if x >= t else "BELOW TARGET"  # noqa: E731
     print(f"a/c  = {ac:6.2f}  (target >= 5)    {ok(ac, 5.0)}")
-    print(f"a/b  = {ab:6.2f}  (target >= 0.8)  {ok(ab, 0.8)}")
+    print(
+        f"a/b  = {ab:6.2f}  (target >= 0.8)  {ok(ab, 0.8)}  (median of {a.repeats} back-to-back "
+        "pairs)"
+    )
     if a.damping == "inertia":
         print(f"a/c' = {rate_a / rate_c2:6.2f}  (numpy doing less work than (a))")
     print(f"(c) extrapolated: {work / rate_c:.0f} s for {a.batch} x {a.steps} steps")
