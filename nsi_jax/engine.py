@@ -123,8 +123,10 @@ def push_xfrc(spec: EpisodeSpec, nbody: int, ep: Episodes, step: jax.Array) -> j
     else:
         shape = jnp.ones_like(rel)
     f = jnp.where(active, shape, 0.0)[:, None] * ep.push_force_world  # (k, 3)
-    xfrc = jnp.zeros((nbody, 6), dtype)
-    return xfrc.at[ep.push_body, :3].add(f)
+    # one-hot sum instead of a scatter (elementwise under vmap)
+    onehot = (ep.push_body[:, None] == jnp.arange(nbody)[None, :]).astype(dtype)  # (k, nbody)
+    force = jnp.sum(onehot[:, :, None] * f[:, None, :], axis=0)  # (nbody, 3)
+    return jnp.concatenate([force, jnp.zeros_like(force)], axis=1)
 
 
 def _measured_terms(t, ep: Episodes, spec: EpisodeSpec, step):
@@ -190,7 +192,9 @@ def episode_fn(
         later = jnp.where(onset[None, :] > onset[:, None], onset[None, :], T)
         window_end = jnp.min(later, axis=1) if k_push else jnp.zeros(0, jnp.int32)
         push_end = onset + ep.push_steps
-        sustained = jnp.any(ep.wrench_world != 0)
+        # static: what the spec switches off is not computed
+        sustained = any(v != 0 for v in spec.wrench.force_N + spec.wrench.torque_Nm)
+        friction_on = any(v != 0 for v in spec.randomization.joint_friction_Nm)
 
         def control_step(carry, step):
             d, cs, buf, tau_prev, acc, bad, bad_step = carry
@@ -206,16 +210,20 @@ def episode_fn(
                     robot, d, joint_velocity_for_feedforward(tm, target, cfg), model=m
                 )
             tau, cs_new = law(tm, gains, target, cfg, limits, cs, C_times, dt, step)
-            buf = buf.at[step % L].set(tau)
-            tau_applied = buf[(step - ep.delay) % L]
-            friction = -ep.friction_Nm * jnp.tanh(t.qdot / 0.01)
+            if L > 1:
+                buf = buf.at[step % L].set(tau)
+                tau_applied = buf[(step - ep.delay) % L]
+            else:
+                tau_applied = tau
+            tau_plant = tau_applied
+            if friction_on:
+                tau_plant = tau_plant - ep.friction_Nm * jnp.tanh(t.qdot / 0.01)
             xfrc = push_xfrc(spec, nbody, ep, step)
-            xfrc = xfrc + jnp.where(
-                sustained, ee_wrench_to_xfrc(robot, d, ep.wrench_world), jnp.zeros_like(xfrc)
-            )
-            d_new = physics.finish(m, d, tau_applied + friction, xfrc)
+            if sustained:
+                xfrc = xfrc + ee_wrench_to_xfrc(robot, d, ep.wrench_world)
+            d_new = physics.finish(m, d, tau_plant, xfrc)
             for _ in range(spec.timing.substeps - 1):
-                d_new = physics.finish(m, physics.prepare(m, d_new), tau_applied + friction, xfrc)
+                d_new = physics.finish(m, physics.prepare(m, d_new), tau_plant, xfrc)
             # metrics at the state the controller acted on
             e_p = t.p_world_ee - target.p_world_ee
             e_r = rotations.rotation_error_axis_angle(t.R_world_ee, target.R_world_ee)

@@ -130,15 +130,14 @@ _SHARDED = textwrap.dedent(
     r = nsi_jax.load_robot("panda")
     g = nsi_jax.Gains.default(r)
     two = engine.simulate(r, g, SPEC, jax.random.key(7), N, chunk_size=4)
-    one = engine.simulate(r, g, SPEC, jax.random.key(7), N, chunk_size=4, devices=jax.devices()[:1])
-    np.savez({out!r}, two=two.metrics.rms_pos_m, one=one.metrics.rms_pos_m,
-             two_env=two.envelope, one_env=one.envelope)
+    np.savez({out!r}, two=two.metrics.rms_pos_m, two_env=two.envelope)
     """
 )
 
 
 def test_two_devices_equal_one(tmp_path, results):
-    """Sharding the episode axis over 2 host devices gives the single-device numbers."""
+    """Sharding the episode axis over 2 host devices gives the single-device numbers (this
+    process's chunk-4 run; the child only compiles the sharded program)."""
     out = tmp_path / "sharded.npz"
     env = dict(os.environ)
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
@@ -148,11 +147,11 @@ def test_two_devices_equal_one(tmp_path, results):
     )
     assert p.returncode == 0, p.stderr[-3000:]
     z = np.load(out)
-    np.testing.assert_allclose(z["two"], z["one"], rtol=1e-5, atol=1e-7)
+    one = results[4]
+    np.testing.assert_allclose(z["two"], one.metrics.rms_pos_m, rtol=1e-5, atol=1e-7)
     # per-device batches are 2 vs 4 wide, so float32 rounding differs: the rotation error from
     # float32 rotation matrices resolves ~1e-7 rad near zero, hence atol 1e-6 (m | rad)
-    np.testing.assert_allclose(z["two_env"], z["one_env"], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(z["one"], results[4].metrics.rms_pos_m, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(z["two_env"], one.envelope, rtol=1e-5, atol=1e-6)
 
 
 def test_held_damping_changes_little(panda, results):
