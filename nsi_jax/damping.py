@@ -9,8 +9,8 @@ Three ways to get a damping matrix D from a stiffness K (all pure, one arm, any 
   by the coordinates, find Q with ``Λ = Q Qᵀ`` and ``K = Q K₀ Qᵀ`` (K₀ diagonal), then
   ``D₁ = Q diag(2 √k₀ᵢ) Qᵀ`` (critical damping of every decoupled mode). With ``Λ = F Fᵀ``
   (a Cholesky factor) this is ``D₁ = 2 F sqrtm(F⁻¹ K F⁻ᵀ) Fᵀ``: no eigenvectors of a
-  generalized problem are needed, and the derivative of ``sqrtm`` is defined by its Sylvester
-  equation, which stays finite when eigenvalues repeat (isotropic K, the common case).
+  generalized problem are needed. ``sqrtm`` is a Newton–Schulz iteration (matrix products
+  only), so its derivative stays finite when eigenvalues repeat (isotropic K, the common case).
   Per-axis ratios are applied as ``D = diag(√ξ) D₁ diag(√ξ)`` (exact ``ξ D₁`` for equal ξ; the
   diagonal entries scale by ξ_i).
 """

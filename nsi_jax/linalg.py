@@ -9,7 +9,9 @@ does not help). These unrolled versions are elementwise code under ``vmap`` — 
 no hang — and for 6×6/7×7 matrices they are as fast or faster.
 
 Everything takes one matrix (batch with ``vmap``) and is differentiable by plain autodiff,
-except :func:`eigh_jacobi`, whose use in :func:`nsi_jax.damping.spd_sqrtm` has its own JVP.
+except :func:`eigh_jacobi` (kept for reference and tests; the controller's matrix square root,
+:func:`nsi_jax.damping.spd_sqrtm`, uses a Newton–Schulz iteration on :func:`matmul` instead,
+about 6x cheaper at batch 1024).
 """
 
 from __future__ import annotations

@@ -901,14 +901,23 @@ def test_held_damping_matrices():
     inputs (held) or a copy of the state (1e-6 relative for the fresh case under vmap, float32
     batch-vs-single rounding)."""
     from nsi_jax.controller import damping_matrices, held_damping_matrices
-    from nsi_jax.dynamics import terms
+    from nsi_jax.dynamics import Terms
 
     with x64_off():
         robot = get_robot("panda")
-        q, qd = random_states(robot, 3, seed=5)
-        t = jax.jit(jax.vmap(lambda q, qd: terms(robot, nsi_jax.make_state(robot, q, qd))))(
-            jnp.asarray(q, jnp.float32), jnp.asarray(qd, jnp.float32)
-        )
+        # synthetic terms (the damping design reads only M and J): no MJX compile needed
+        rng = np.random.default_rng(5)
+        n, b = robot.n, 3
+        A = rng.standard_normal((b, n, n))
+        M = np.einsum("bij,bkj->bik", A, A) / n + 0.2 * np.eye(n)
+        z = np.zeros((b, n))
+        t = Terms(
+            q=z, qdot=z, M=M, J=rng.standard_normal((b, 6, n)), g=z, c=z,
+            p_world_ee=np.zeros((b, 3)), R_world_ee=np.tile(np.eye(3), (b, 1, 1)),
+            xdot_world_ee=np.zeros((b, 6)), Jdot=np.zeros((b, 6, n)),
+            Jdot_qdot=np.zeros((b, 6)),
+        )  # fmt: skip
+        t = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), t)
         gains = Gains.default(robot)
         cfg = ControllerConfig(damping_update_steps=4)
         state = ControllerState.zeros(robot)._replace(

@@ -86,9 +86,12 @@ def test_terms_match_mujoco_float32(robot_id):
     _check(robot_id, "float32", 1e-4)
 
 
-@pytest.mark.parametrize("robot_id", ROBOT_IDS)
+@pytest.mark.parametrize("robot_id", ["panda", "panda_rail"])
 def test_jdot_qdot_matches_central_difference(robot_id):
     """J̇q̇ from jax.jvp vs (J(q + h q̇) - J(q - h q̇)) / 2h · q̇, float64, h = 1e-6.
+
+    Panda (hinges) and panda_rail (a slide joint, r = 2): iiwa14 and arm6 run the same
+    hinge-chain code (dropped to keep the suite's compile time down).
 
     Truncation error is O(h²) ≈ 1e-12 and rounding ≈ eps/h ≈ 1e-10, so 1e-7 relative is loose.
     """
@@ -105,9 +108,13 @@ def test_jdot_qdot_matches_central_difference(robot_id):
 
 
 def test_vmap_equals_loop(panda):
+    # without J̇ (its jvp through the kinematics doubles the compile; J̇ is checked per state
+    # against central differences above, and vmap of a jvp is plain JAX)
     q, qd = random_states(panda, 6, seed=3)
-    one = jax.jit(lambda q, qd: nsi_jax.terms(panda, nsi_jax.make_state(panda, q, qd)))
-    batched = batched_terms(panda, with_jdot=True)(q, qd)
+    one = jax.jit(
+        lambda q, qd: nsi_jax.terms(panda, nsi_jax.make_state(panda, q, qd), with_jdot=False)
+    )
+    batched = batched_terms(panda, with_jdot=False)(q, qd)
     for i in range(len(q)):
         single = one(q[i], qd[i])
         for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched), strict=True):
