@@ -35,7 +35,7 @@ SQRTM_SPREAD = {jnp.dtype(jnp.float32): 1e6, jnp.dtype(jnp.float64): 1e8}
 
 
 @functools.cache
-def _newton_schulz_scalings(spread: float, tol: float) -> tuple[float, ...]:
+def _newton_schulz_scalings(spread: float, tol: float, k: int) -> tuple[float, ...]:
     """Static scaling factors α_k of the scaled Newton–Schulz iteration (Chen & Chow 2014).
 
     The iteration is the Newton–Schulz sign iteration ``X ← ½ α X (3 − α² X²)`` applied to
@@ -43,7 +43,7 @@ def _newton_schulz_scalings(spread: float, tol: float) -> tuple[float, ...]:
     [l, 1], ``α = √(3 / (1 + l + l²))`` maps both ends to the same value, the new lower bound
     ``l ← ½ α (3 − α²)``; α → 1 (plain Newton–Schulz) as l → 1. l₀ follows from the spread.
     """
-    lo = (1.0 / (spread * 7.0**0.5)) ** 0.5  # ‖A‖_F ≤ √k λ_max, k ≤ 7 here
+    lo = (1.0 / (spread * k**0.5)) ** 0.5  # ‖A‖_F ≤ √k λ_max for a (k, k) matrix
     alphas = []
     while 1.0 - lo > tol:
         a = (3.0 / (1.0 + lo + lo * lo)) ** 0.5
@@ -60,7 +60,7 @@ def spd_sqrtm(A: jax.Array) -> jax.Array:
     ``Z → (A/c)^-½`` (Higham, "Functions of Matrices", 2008, §6.3 for the unscaled form).
     Matrix products only — no eigenvectors — so it is fast under a large ``vmap``, and its
     derivative (plain autodiff of the fixed iteration, a polynomial in A) is finite at repeated
-    eigenvalues (isotropic K) and at zero ones. 11 (float32) / 15 (float64) iterations reach
+    eigenvalues (isotropic K) and at zero ones. 12 (float32) / 16 (float64) steps (7×7) reach
     the dtype's precision for eigenvalue spreads up to :data:`SQRTM_SPREAD`.
     """
     k = A.shape[0]
@@ -68,7 +68,7 @@ def spd_sqrtm(A: jax.Array) -> jax.Array:
     A = 0.5 * (A + A.T)
     eye = jnp.eye(k, dtype=dtype)
     c = jnp.sqrt(jnp.sum(A * A) + _TINY)
-    alphas = _newton_schulz_scalings(SQRTM_SPREAD.get(dtype, 1e8), float(jnp.finfo(dtype).eps))
+    alphas = _newton_schulz_scalings(SQRTM_SPREAD.get(dtype, 1e8), float(jnp.finfo(dtype).eps), k)
 
     def step(YZ, a):
         Y, Z = YZ

@@ -1,17 +1,16 @@
 """Small dense linear algebra (k ≤ ~12) in plain ``jax.numpy``, unrolled over static sizes.
 
 Why not ``jnp.linalg`` / ``jax.scipy.linalg``: on CPU those lower to LAPACK custom calls
-(potrf, trsm, syevd) that jax runs through a parallel batch map; with a large ``vmap`` batch two
+(potrf, trsm) that jax runs through a parallel batch map; with a large ``vmap`` batch two
 such calls executing concurrently inside one XLA program deadlock the CPU runtime (observed
 with jax 0.10.2 at batch 1024: all workers idle, two threads waiting in
 ``jax::ParallelBatchMap`` from ``lapack_strsm_ffi``; ``--xla_cpu_multi_thread_eigen=false``
 does not help). These unrolled versions are elementwise code under ``vmap`` — no custom calls,
 no hang — and for 6×6/7×7 matrices they are as fast or faster.
 
-Everything takes one matrix (batch with ``vmap``) and is differentiable by plain autodiff,
-except :func:`eigh_jacobi` (kept for reference and tests; the controller's matrix square root,
-:func:`nsi_jax.damping.spd_sqrtm`, uses a Newton–Schulz iteration on :func:`matmul` instead,
-about 6x cheaper at batch 1024).
+Everything takes one matrix (batch with ``vmap``) and is differentiable by plain autodiff. (The
+matrix square root, :func:`nsi_jax.damping.spd_sqrtm`, is a Newton–Schulz iteration on
+:func:`matmul`: no eigendecomposition is needed anywhere in the hot path.)
 """
 
 from __future__ import annotations
@@ -89,40 +88,3 @@ def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
 def spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """x with ``A x = b`` for SPD ``A`` (symmetrized first)."""
     return cho_solve(cholesky(0.5 * (A + A.T)), b)
-
-
-def eigh_jacobi(A: jax.Array, sweeps: int = 8) -> tuple[jax.Array, jax.Array]:
-    """Eigenvalues w (k,) and orthonormal eigenvectors V (columns) of symmetric A (k, k).
-
-    Cyclic Jacobi rotations, a fixed number of sweeps (static; convergence is quadratic, so 8
-    sweeps reach float64 rounding for k ≤ 8; one sweep is unrolled, the sweeps are a
-    ``fori_loop`` to keep compile time down). Exact for diagonal / repeated-eigenvalue input
-    (the rotation is the identity where the off-diagonal entry is zero). Not meant to be
-    differentiated directly.
-    """
-    k = A.shape[0]
-    A = 0.5 * (A + A.T)
-    tiny = jnp.finfo(A.dtype).tiny
-
-    def sweep(_, AV):
-        A, V = AV
-        for p in range(k - 1):
-            for q in range(p + 1, k):
-                apq = A[p, q]
-                nonzero = jnp.abs(apq) > tiny
-                theta = (A[q, q] - A[p, p]) / (2.0 * jnp.where(nonzero, apq, 1.0))
-                t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(1.0 + theta * theta))
-                t = jnp.where(theta == 0, 1.0, t)
-                t = jnp.where(nonzero, t, 0.0)
-                c = 1.0 / jnp.sqrt(1.0 + t * t)
-                s = t * c
-                rp, rq = A[p], A[q]
-                A = A.at[p].set(c * rp - s * rq).at[q].set(s * rp + c * rq)
-                cp, cq = A[:, p], A[:, q]
-                A = A.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
-                vp, vq = V[:, p], V[:, q]
-                V = V.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
-        return A, V
-
-    A, V = jax.lax.fori_loop(0, sweeps, sweep, (A, jnp.eye(k, dtype=A.dtype)))
-    return jnp.diagonal(A), V

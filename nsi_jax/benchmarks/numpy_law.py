@@ -124,6 +124,7 @@ class NumpyLaw:
         self.all_hinge = bool(self.hinge.all())
         W = m.body_subtreemass[self.dof_body][:, None] * m.opt.gravity[None, :]  # (n, 3) [N]
         self.W = W
+        self._held = None  # damping matrices held between updates (see _damping)
         # work buffers (mj_jacSite writes the two row blocks of J in place)
         self.M = np.zeros((n, n))
         self.J = np.zeros((6, n))
@@ -169,7 +170,7 @@ class NumpyLaw:
         """(D_task, D_null); with ``step``, updated every ``config.damping_update_steps``
         steps and held in between, as nsi_jax does in a closed loop."""
         n = self.config.damping_update_steps
-        if step is None or n == 1 or not hasattr(self, "_held") or step % n == 0:
+        if step is None or n == 1 or self._held is None or step % n == 0:
             self._held = (self._task_damping(A), self._null_damping(M))
         return self._held
 
