@@ -22,12 +22,17 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from nsi_jax._timings import Phases
 
 BENCHMARKS = {
     "physics": "nsi_jax.benchmarks.physics",
     "nullspace": "nsi_jax.benchmarks.nullspace",
     "controller": "nsi_jax.benchmarks.controller",
     "sim": "nsi_jax.benchmarks.sim",
+    "startup": "nsi_jax.benchmarks.startup",
 }
 
 CACHE_ENV = "NSI_JAX_CACHE_DIR"
@@ -116,7 +121,8 @@ def _load_robot(name: str):
     return _ROBOTS[name]
 
 
-def _check_out_dir(out: Path, overwrite: bool) -> None:
+def _check_out_dir(out: Path, overwrite: bool, create: bool = True) -> None:
+    """Refuse a file or a non-empty folder (unless ``overwrite``); then create ``out``."""
     from nsi_jax.errors import ConfigError
 
     if out.exists() and not out.is_dir():
@@ -129,6 +135,8 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
                 f"--out: folder '{out}' is not empty ({shown}); choose a new folder, or pass "
                 "--overwrite to replace nsi-jax's output files in it"
             )
+    if not create:
+        return
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -138,19 +146,22 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
 
 
 class _Progress:
-    """tqdm bar over episodes; says "compiling" (refreshing its clock) until the first chunk."""
+    """tqdm bar over episodes; says "compiling" (refreshing its clock) until the first chunk.
+
+    Disabled, it only records the first chunk's time (and tqdm is not imported)."""
 
     def __init__(self, total: int, enabled: bool):
-        from tqdm import tqdm
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
 
-        self.bar = tqdm(
-            total=total,
-            unit="ep",
-            desc="compiling + first chunk",
-            disable=not enabled,
-            file=sys.stderr,
-            dynamic_ncols=True,
-        )
+            self.bar = tqdm(
+                total=total,
+                unit="ep",
+                desc="compiling + first chunk",
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
         self.t0 = time.perf_counter()
         self.first_chunk_s: float | None = None
         self.first_chunk_episodes = 0
@@ -169,27 +180,33 @@ class _Progress:
             self.first_chunk_s = time.perf_counter() - self.t0
             self.first_chunk_episodes = done
             self._done.set()
-            self.bar.set_description("simulating")
-        self.bar.update(done - self.bar.n)
+            if self.bar is not None:
+                self.bar.set_description("simulating")
+        if self.bar is not None:
+            self.bar.update(done - self.bar.n)
 
     def close(self) -> None:
         self._done.set()
         if self._thread is not None:
             self._thread.join()
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    import jax
-    import numpy as np
+    from nsi_jax._timings import Phases
 
-    import nsi_jax
-    from nsi_jax import engine, report
-    from nsi_jax.episodes import EpisodeSpec, push_body_ids
+    phases = Phases()
+    try:
+        return _run_simulate(args, phases)
+    finally:
+        phases.stop()
+
+
+def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
     from nsi_jax.errors import ConfigError
-    from nsi_jax.gains_io import gains_to_dict, load_gains
-    from nsi_jax.metrics import aggregate
 
+    # checks that need no jax first: a mistyped option fails in milliseconds
     if args.episodes < 1:
         raise ConfigError(f"--episodes: must be >= 1, got {args.episodes}")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -197,6 +214,22 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.chunk_size < 1:
         raise ConfigError(f"--chunk-size: must be >= 1, got {args.chunk_size}")
     out = Path(args.out).expanduser()
+    _check_out_dir(out, args.overwrite, create=False)  # created once the inputs are valid
+    if args.spec is not None and not Path(args.spec).is_file():
+        raise ConfigError(f"--spec: {Path(args.spec)}: file not found")
+    if args.gains is not None and not Path(args.gains).expanduser().is_file():
+        raise ConfigError(f"--gains: {Path(args.gains).expanduser()}: gains file not found")
+    with phases("import"):
+        import jax
+        import numpy as np
+
+        import nsi_jax
+        from nsi_jax import engine, report
+        from nsi_jax.episodes import EpisodeSpec, push_body_ids
+        from nsi_jax.gains_io import gains_to_dict, load_gains
+        from nsi_jax.metrics import aggregate
+    if args.timings:
+        phases.listen_to_jax()
     # before anything compiles, so every compile of this run can use (and fill) the cache
     cache = setup_compilation_cache(not args.no_cache)
     if args.spec is not None:
@@ -208,7 +241,8 @@ def _simulate(args: argparse.Namespace) -> int:
         spec = EpisodeSpec()
     if args.duration is not None:
         spec = spec.replace(timing=dataclasses.replace(spec.timing, duration_s=args.duration))
-    robot = _load_robot(args.robot)
+    with phases("load_robot"):
+        robot = _load_robot(args.robot)
     try:
         push_body_ids(robot, spec)
     except ConfigError as e:
@@ -234,15 +268,16 @@ def _simulate(args: argparse.Namespace) -> int:
     progress = _Progress(args.episodes, enabled=not args.no_progress)
     t0 = time.perf_counter()
     try:
-        result = engine.simulate(
-            robot,
-            gains,
-            spec,
-            jax.random.key(args.seed),
-            args.episodes,
-            chunk_size=args.chunk_size,
-            progress=progress,
-        )
+        with phases("simulate"):
+            result = engine.simulate(
+                robot,
+                gains,
+                spec,
+                jax.random.key(args.seed),
+                args.episodes,
+                chunk_size=args.chunk_size,
+                progress=progress,
+            )
     finally:
         progress.close()
     total_s = time.perf_counter() - t0
@@ -271,7 +306,8 @@ def _simulate(args: argparse.Namespace) -> int:
         },
     }
     try:
-        paths = report.write_outputs(result, out, robot, meta)
+        with phases("write"):
+            paths = report.write_outputs(result, out, robot, meta)
     except OSError as e:
         raise ConfigError(f"--out: cannot write into '{out}': {e.strerror or e}") from e
     rate = f", {steady:,.0f} env-steps/s after it" if steady else ""
@@ -279,6 +315,8 @@ def _simulate(args: argparse.Namespace) -> int:
         f"{total_s:.1f} s in all (first chunk incl. compile {first_s:.1f} s{rate}); "
         f"wrote {', '.join(paths)} to {out}"
     )
+    if args.timings:
+        print(phases.line(), file=sys.stderr)
     return 0
 
 
@@ -313,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument(
+        "--timings",
+        action="store_true",
+        help="print phase times (import, load_robot, trace, lower, compile, simulate, write) "
+        "as one JSON line on stderr",
+    )
     s.set_defaults(func=_simulate)
     s = sub.add_parser("bench", help="run a benchmark that prints ratios")
     s.add_argument("name", choices=sorted(BENCHMARKS))
@@ -322,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import nsi_jax  # noqa: F401  (sets the XLA flag before jax starts)
+    import nsi_jax  # noqa: F401  (sets the XLA flag before jax starts; imports no jax)
     from nsi_jax.errors import NsiJaxError
 
     args = build_parser().parse_args(argv)

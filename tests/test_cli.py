@@ -22,7 +22,7 @@ import yaml
 from conftest import ROOT
 
 import nsi_jax
-from nsi_jax import cli
+from nsi_jax import _timings, cli
 from nsi_jax.benchmarks import numpy_law
 from nsi_jax.episodes import default_push_bodies
 from nsi_jax.gains_io import gains_to_dict, load_gains, save_gains
@@ -109,6 +109,32 @@ def test_simulate_outputs_and_no_clobber(tmp_path, capsys):
     assert code == 0
     assert (out_dir / "notes.txt").read_text() == "mine"
     assert json.loads((out_dir / "metrics.json").read_text())["meta"]["seed"] == 1
+
+
+def test_simulate_timings_record(tmp_path, capsys):
+    """--timings adds one JSON record to stderr (phases, jax's trace/lower/compile within them)
+    and removes its jax listeners afterwards."""
+    from jax._src import monitoring
+
+    def listeners():
+        return len(monitoring._event_time_span_listeners), len(monitoring._event_listeners)
+
+    before = listeners()
+    code, _, err = run([*SIM, "--timings", "--out", str(tmp_path / "t")], capsys)
+    assert code == 0
+    assert err.count("\n") == 1, err
+    doc = _timings.parse_line(err)
+    assert doc is not None, err
+    phases = doc["phases_s"]
+    assert set(phases) == {"import", "load_robot", "simulate", "write"}
+    assert all(v >= 0 for v in phases.values()) and phases["write"] > 0
+    in_sim = doc["jax_by_phase_s"]["simulate"]
+    assert set(in_sim) == {"trace", "lower", "compile"}
+    assert 0 <= sum(in_sim.values()) <= phases["simulate"] + 1e-3  # inside the phase
+    for kind, total in doc["jax_s"].items():
+        assert total + 1e-3 >= in_sim[kind]
+    assert doc["total_s"] + 1e-3 >= sum(phases.values())
+    assert listeners() == before
 
 
 def test_simulate_with_gains_and_spec_files(tmp_path, capsys, panda):
