@@ -259,6 +259,15 @@ def test_bench_startup_summary_on_fake_numbers():
     assert text.count("NO") == 2 and "yes" in text
     assert "<= 30 s" in text and "<= 8 s" in text and ">= 0.8" in text
     assert "XLA compile or cache load" in text and "2/2" in text
+    assert s["warm_runs_that_missed_the_cache"] == [] and "WARNING" not in text
+
+
+def test_bench_startup_flags_a_warm_run_that_compiled():
+    raw = _fake_raw()
+    raw["large_warm"]["timings"]["counts"] = {"cache_hits": 0, "cache_misses": 2}
+    s = startup.summarize(raw)
+    assert s["warm_runs_that_missed_the_cache"] == ["large_warm"]
+    assert "WARNING: warm run(s) large_warm missed the compilation cache" in startup.format_table(s)
 
 
 def test_bench_startup_table_without_large_or_timings():

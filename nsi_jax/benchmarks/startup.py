@@ -188,6 +188,11 @@ def _breakdown(run: dict[str, Any]) -> dict[str, float] | None:
     }
 
 
+def _misses(run: dict[str, Any]) -> int:
+    """Persistent-cache misses of one run (0 without a ``--timings`` record)."""
+    return int(((run.get("timings") or {}).get("counts") or {}).get("cache_misses", 0))
+
+
 def _median_breakdown(runs: list[dict[str, Any]]) -> dict[str, float] | None:
     parts = [b for b in (_breakdown(r) for r in runs) if b is not None]
     if not parts:
@@ -213,6 +218,10 @@ def summarize(raw: dict[str, Any]) -> dict[str, Any]:
             "breakdown_warm": _median_breakdown(raw["tiny_warm"]),
         },
         "targets": dict(TARGETS),
+        # a warm run that compiled anew was not warm (e.g. the code changed between runs)
+        "warm_runs_that_missed_the_cache": [
+            r["label"] for r in [*raw["tiny_warm"], raw.get("large_warm")] if r and _misses(r)
+        ],
         "versions": raw["tiny_cold"].get("versions", {}),
         "devices": raw["tiny_cold"].get("devices", []),
     }
@@ -312,6 +321,14 @@ def format_table(s: dict[str, Any]) -> str:
         ]
         rows.append(("persistent-cache hits / lookups", *hits))
         lines += ["", *_aligned(rows, ("<", ">", ">"))]
+    missed = s.get("warm_runs_that_missed_the_cache") or []
+    if missed:
+        lines += [
+            "",
+            f"WARNING: warm run(s) {', '.join(missed)} missed the compilation cache (they "
+            "compiled anew: did the code or the environment change between runs?); their "
+            "figures are not warm ones.",
+        ]
     v = s.get("versions", {})
     if v:
         devices = ", ".join(s.get("devices", [])) or "?"
