@@ -47,6 +47,7 @@ _LAZY: dict[str, str] = {
 _SUBMODULES = frozenset(
     {
         "benchmarks",
+        "cache",
         "cli",
         "config",
         "controller",
@@ -60,6 +61,7 @@ _SUBMODULES = frozenset(
         "metrics",
         "nullspace",
         "physics",
+        "program_cache",
         "report",
         "robot",
         "rotations",

@@ -5,9 +5,10 @@ Sub-commands: ``info`` (versions, devices, XLA flag state, built-in robots), ``s
 ``bench <name>`` (benchmarks that print ratios). Later work adds ``tune``, ``export``.
 Bad input exits with status 2 and ONE line ``nsi-jax: error: ...`` on stderr naming the field.
 
-``simulate`` keeps JAX's persistent compilation cache in ``$NSI_JAX_CACHE_DIR`` if set, else
-``$XDG_CACHE_HOME/nsi_jax/jax`` (``~/.cache/nsi_jax/jax``), so a second run with the same
-robot, spec and chunk size skips the XLA compile; ``--no-cache`` turns it off.
+``simulate`` keeps its caches (XLA executables and serialized traced programs, see
+:mod:`nsi_jax.cache`) in ``$NSI_JAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/nsi_jax``
+(``~/.cache/nsi_jax``), so a second run with the same robot, spec and chunk size skips both
+the Python tracing and the XLA compile; ``--no-cache`` turns them off.
 """
 
 from __future__ import annotations
@@ -76,34 +77,21 @@ def _info(_args: argparse.Namespace) -> int:
 
 
 def default_cache_dir() -> Path:
-    """``$NSI_JAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/nsi_jax/jax``, else
-    ``~/.cache/nsi_jax/jax``."""
-    if os.environ.get(CACHE_ENV):
-        return Path(os.environ[CACHE_ENV]).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base).expanduser() / "nsi_jax" / "jax"
+    """The cache root (see :mod:`nsi_jax.cache`)."""
+    from nsi_jax.cache import default_cache_dir as root
+
+    return root()
 
 
 def setup_compilation_cache(enabled: bool = True) -> Path | None:
-    """Point JAX's persistent compilation cache at :func:`default_cache_dir` (or turn it off).
-
-    Returns the folder in use, or None (disabled, or the folder cannot be created: then the run
-    goes on without a cache and says so on stderr).
-    """
-    import jax
+    """Turn on (or off) both caches of :mod:`nsi_jax.cache`: XLA executables and serialized
+    programs. Returns the cache root in use, or None."""
+    from nsi_jax import cache
 
     if not enabled:
-        jax.config.update("jax_enable_compilation_cache", False)
+        cache.disable()
         return None
-    d = default_cache_dir()
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        print(f"nsi-jax: note: compilation cache off ({d}: {e.strerror or e})", file=sys.stderr)
-        return None
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", str(d))
-    return d
+    return cache.enable()
 
 
 _ROBOTS: dict[str, object] = {}
@@ -349,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--overwrite", action="store_true", help="allow a non-empty --out (replaces our files)"
     )
-    s.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    s.add_argument("--no-cache", action="store_true", help="no caches (trace, compile anew)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument(
         "--timings",

@@ -124,7 +124,11 @@ def jacobian_dot(robot: Robot, model: mjx.Model, q: jax.Array, qdot: jax.Array) 
 
 
 def terms(
-    robot: Robot, data: mjx.Data, model: mjx.Model | None = None, with_jdot: bool = True
+    robot: Robot,
+    data: mjx.Data,
+    model: mjx.Model | None = None,
+    with_jdot: bool = True,
+    g: jax.Array | None = None,
 ) -> Terms:
     """Rigid-body terms at the state in ``data`` (position and velocity stages already run).
 
@@ -135,11 +139,15 @@ def terms(
       model: model override (batched payload models), defaults to ``robot.mjx_model``.
       with_jdot: compute ``J̇ q̇`` (one extra forward-mode kinematics pass); only trajectory
         feedforward needs it. Static.
+      g: (n,) gravity force to report instead of the model's, e.g. the nominal gravity a
+        controller compensates while the plant carries an unknown payload. ``c`` is then
+        ``qfrc_bias - g`` (the plant's bias minus that gravity), not the plant's C q̇.
     """
     m = robot.mjx_model if model is None else model
     M = mjx.full_m(m, data)
     J = site_jacobian(robot, m, data)
-    g = gravity_torque(robot, m, data)
+    if g is None:
+        g = gravity_torque(robot, m, data)
     qdot = data.qvel
     if with_jdot:
         Jdot = jacobian_dot(robot, m, data.qpos, qdot)

@@ -17,21 +17,23 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from pathlib import Path
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import cache, metrics, nullspace, physics, rotations
 from . import linalg as la
-from . import metrics, nullspace, physics, rotations
 from ._mjx import mjx
 from .controller import ControllerConfig, ControllerState, joint_velocity_for_feedforward, law
-from .dynamics import coriolis_times, gravity_torque, make_state, terms
-from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sample
+from .dynamics import coriolis_times, gravity_torque, terms
+from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .errors import ConfigError
 from .gains import Gains
+from .program_cache import CachedProgram, robot_digest
 from .robot import Robot
 from .sim import ee_wrench_to_xfrc
 from .target import Target
@@ -185,9 +187,12 @@ def episode_fn(
 
     def run(gains: Gains, ep: Episodes) -> EpisodeOutput:
         m = plant_model(robot, spec, ep)
-        pose0 = Target.hold(robot, ep.q_init)
-        d0 = make_state(robot, ep.q_init, jnp.zeros_like(ep.q_init), model=m)
-        g0 = gravity_torque(robot, nominal, d0, body_ipos=nominal.body_ipos)
+        # every control step starts with physics.prepare, so the initial data needs only the
+        # state; one kinematics pass gives the held pose and the initial gravity torque
+        d0 = robot.data_template.replace(qpos=ep.q_init, qvel=jnp.zeros_like(ep.q_init))
+        kin = mjx.kinematics(nominal, d0)
+        pose0 = Target.hold_from_kinematics(robot, kin, ep.q_init)
+        g0 = gravity_torque(robot, nominal, kin, body_ipos=nominal.body_ipos)
         onset = ep.push_onset
         later = jnp.where(onset[None, :] > onset[:, None], onset[None, :], T)
         window_end = jnp.min(later, axis=1) if k_push else jnp.zeros(0, jnp.int32)
@@ -200,8 +205,9 @@ def episode_fn(
             d, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
             d = physics.prepare(m, d)
-            t = terms(robot, d, model=m, with_jdot=cfg.feedforward)
-            t = t._replace(g=gravity_torque(robot, nominal, d, body_ipos=nominal.body_ipos))
+            # the controller compensates the nominal gravity (the payload is unknown to it)
+            g_nominal = gravity_torque(robot, nominal, d, body_ipos=nominal.body_ipos)
+            t = terms(robot, d, model=m, with_jdot=cfg.feedforward, g=g_nominal)
             tm = _measured_terms(t, ep, spec, step)
             target = target_at(spec, pose0, ep, step)
             C_times = None
@@ -296,6 +302,33 @@ def compiled_batch(robot: Robot, spec: EpisodeSpec, config: ControllerConfig, de
     return jax.jit(jax.vmap(episode_fn(robot, spec, config, decimate), in_axes=(None, 0)))
 
 
+@functools.lru_cache(maxsize=16)
+def batch_program(
+    robot: Robot,
+    spec: EpisodeSpec,
+    config: ControllerConfig,
+    decimate: int,
+    directory: Path | None,
+) -> CachedProgram:
+    """:func:`compiled_batch` run through the serialized-program cache in ``directory``
+    (None: traced in this process)."""
+    key_parts = {
+        "robot": robot_digest(robot),
+        "spec": spec.to_dict(),
+        "config": dataclasses.asdict(config),
+        "decimate": decimate,
+    }
+    fn = compiled_batch(robot, spec, config, decimate)
+    return CachedProgram(fn, f"episodes-{robot.name}", key_parts, directory)
+
+
+@functools.lru_cache(maxsize=16)
+def sample_program(robot: Robot, spec: EpisodeSpec, directory: Path | None) -> CachedProgram:
+    """The episode sampler ``(key, indices) -> Episodes`` through the program cache."""
+    key_parts = {"robot": robot_digest(robot), "spec": spec.to_dict()}
+    return CachedProgram(sampler(spec, robot), f"sample-{robot.name}", key_parts, directory)
+
+
 def _devices_mesh(devices) -> Mesh | None:
     devices = list(jax.devices() if devices is None else devices)
     return Mesh(np.asarray(devices), ("episodes",)) if len(devices) > 1 else None
@@ -312,6 +345,7 @@ def simulate(
     decimate: int = 10,
     devices=None,
     progress: Callable[[int, int], None] | None = None,
+    program_dir: Path | str | Literal["auto"] | None = "auto",
 ) -> SimResult:
     """Run ``n_episodes`` sampled episodes and return host-side metrics and envelopes.
 
@@ -321,6 +355,8 @@ def simulate(
         saturation and rate limit). chunk_size: episodes per compiled call (memory bound);
         rounded up to a multiple of the device count. decimate: envelope sample period [steps].
       devices: devices to shard over (default all). progress: callback(done, total).
+      program_dir: folder of serialized programs (:mod:`nsi_jax.program_cache`); "auto" uses
+        the one :func:`nsi_jax.cache.enable` turned on (none by default); None traces here.
     """
     if n_episodes < 1:
         raise ConfigError(f"episodes: must be >= 1, got {n_episodes}")
@@ -331,12 +367,17 @@ def simulate(
     ndev = 1 if mesh is None else mesh.devices.size
     chunk = min(chunk_size, n_episodes)
     chunk = -(-chunk // ndev) * ndev
-    fn = compiled_batch(robot, spec, config, decimate)
+    if program_dir == "auto":
+        program_dir = cache.program_dir()
+    program_dir = None if program_dir is None else Path(program_dir)
+    fn = batch_program(robot, spec, config, decimate, program_dir)
+    sample_chunk = sample_program(robot, spec, program_dir)
     sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec("episodes"))
     outs, eps_all = [], []
     for start in range(0, n_episodes, chunk):
         count = min(chunk, n_episodes - start)
-        eps = sample(key, spec, robot, chunk, start=start)  # padded chunk: extra episodes dropped
+        # padded chunk: the extra episodes are dropped below
+        eps = sample_chunk(key, jnp.arange(start, start + chunk))
         if sharding is not None:
             eps = jax.device_put(eps, sharding)
         out = fn(gains, eps)

@@ -304,11 +304,13 @@ def sample(key: jax.Array, spec: EpisodeSpec, robot: Robot, n: int, start: int =
     """Episodes ``start .. start + n - 1`` (batch axis 0); episode i uses ``fold_in(key, i)``."""
     if n < 1:
         raise ConfigError(f"episodes: must be >= 1, got {n}")
-    return _sampler(spec, robot)(key, jnp.arange(start, start + n))
+    return sampler(spec, robot)(key, jnp.arange(start, start + n))
 
 
 @functools.lru_cache(maxsize=16)
-def _sampler(spec: EpisodeSpec, robot: Robot):
+def sampler(spec: EpisodeSpec, robot: Robot):
+    """``jit((key, indices (B,)) -> Episodes)``: episode i drawn from ``fold_in(key, i)``."""
+
     def f(key, idx):
         return jax.vmap(lambda i: sample_one(jax.random.fold_in(key, i), spec, robot))(idx)
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .dynamics import make_state
+from ._mjx import mjx
 
 if TYPE_CHECKING:
     from .robot import Robot
@@ -36,12 +36,18 @@ class Target(NamedTuple):
         """Hold the end-effector pose at joint positions ``q`` (n,); null posture ``q`` unless
         ``q_null`` is given. Traceable."""
         q = jnp.asarray(q, robot.dtype)
-        d = make_state(robot, q, jnp.zeros_like(q))
+        d = mjx.kinematics(robot.mjx_model, robot.data_template.replace(qpos=q))
+        return Target.hold_from_kinematics(robot, d, q if q_null is None else q_null)
+
+    @staticmethod
+    def hold_from_kinematics(robot: Robot, data: mjx.Data, q_null: jax.Array) -> Target:
+        """Hold the end-effector pose in ``data`` (kinematics stage run), null posture
+        ``q_null`` (n,). Traceable."""
         z6 = jnp.zeros(6, robot.dtype)
         return Target(
-            p_world_ee=d.site_xpos[robot.ee_site_id],
-            R_world_ee=d.site_xmat[robot.ee_site_id].reshape(3, 3),
-            q_null=q if q_null is None else jnp.asarray(q_null, robot.dtype),
+            p_world_ee=data.site_xpos[robot.ee_site_id],
+            R_world_ee=data.site_xmat[robot.ee_site_id].reshape(3, 3),
+            q_null=jnp.asarray(q_null, robot.dtype),
             xdot_world_ee=z6,
             xddot_world_ee=z6,
         )

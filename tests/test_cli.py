@@ -206,7 +206,7 @@ def test_cache_dir_env_and_xdg(monkeypatch, tmp_path):
     assert cli.default_cache_dir() == tmp_path / "c"
     monkeypatch.delenv(cli.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
-    assert cli.default_cache_dir() == tmp_path / "x" / "nsi_jax" / "jax"
+    assert cli.default_cache_dir() == tmp_path / "x" / "nsi_jax"
 
 
 def test_sim_benchmark_registered():

@@ -1,0 +1,323 @@
+"""Warm starts that skip Python tracing: jitted programs serialized with ``jax.export``.
+
+Tracing an episode program through MJX takes seconds of Python; JAX's persistent compilation
+cache skips the XLA compile but not the trace. :class:`CachedProgram` wraps a jitted function
+of pytrees: on its first call it looks for a serialized copy (``jax.export``) keyed by
+everything the trace depends on, and runs that copy when found, tracing and writing it when
+not. A corrupt, truncated or stale entry is detected (checksum, recorded key ingredients) and
+rebuilt with a :class:`ProgramCacheWarning`; it never fails a run. The deserialized program is
+then compiled through JAX's persistent cache, so a warm start costs a file read and a cache
+load. The program run is the same with and without a cache folder: the exported StableHLO of
+the same jitted function (tests check bit-identical results).
+
+Key ingredients: the caller's (e.g. robot model digest, episode spec, controller config, chunk
+size), the input shapes, dtypes, shardings and pytree structure, the device platform and
+count, ``jax_enable_x64``, the jax / jaxlib / mujoco / mujoco-mjx / nsi_jax versions, and a
+digest of nsi_jax's own source files (so an edited checkout never runs a stale program).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import pickle
+import re
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MAGIC = b"NSIPROG1\n"
+SUFFIX = ".nsiprog"
+_UNTRACED_SOURCES = ("cli.py", "report.py")
+MAX_ENTRIES = 64  # oldest entries beyond this are deleted when a new one is written
+
+
+class ProgramCacheWarning(UserWarning):
+    """A cache entry could not be used (corrupt, unreadable, unwritable); it is rebuilt."""
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """sha256 of nsi_jax's Python source files (names and contents), except those that no
+    traced program runs (the command line, reports, benchmarks)."""
+    h = hashlib.sha256()
+    pkg = Path(__file__).resolve().parent
+    for p in sorted(pkg.rglob("*.py")):
+        if p.name in _UNTRACED_SOURCES or "benchmarks" in p.relative_to(pkg).parts:
+            continue
+        h.update(str(p.relative_to(pkg)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "absent"
+
+
+def environment() -> dict[str, Any]:
+    """The ingredients of every key that do not come from the caller."""
+    from . import __version__
+
+    devices = jax.devices()
+    return {
+        "nsi_jax": __version__,
+        "nsi_jax_source": source_digest(),
+        "jax": jax.__version__,
+        "jaxlib": _version("jaxlib"),
+        "mujoco": _version("mujoco"),
+        "mujoco_mjx": _version("mujoco-mjx"),
+        "platform": devices[0].platform,
+        "device_count": len(devices),
+        "x64": bool(jax.config.read("jax_enable_x64")),
+    }
+
+
+def _tree_text(treedef) -> str:
+    """``str(treedef)`` without memory addresses (static numpy fields of an ``mjx.Model`` print
+    as wrapper objects; their contents are covered by the model digest)."""
+    return re.sub(r" object at 0x[0-9a-fA-F]+", "", str(treedef))
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _leaf_info(x) -> dict[str, Any]:
+    info = {"shape": list(np.shape(x)), "dtype": str(x.dtype)}
+    sharding = getattr(x, "sharding", None)
+    if sharding is not None and len(sharding.device_set) > 1:
+        info["sharding"] = str(sharding)
+    return info
+
+
+def _to_data(x):
+    return jax.random.key_data(x) if _is_key(x) else x
+
+
+def _from_data(x, impl: str | None):
+    return x if impl is None else jax.random.wrap_key_data(x, impl=impl)
+
+
+def _abstract(x) -> jax.ShapeDtypeStruct:
+    sharding = getattr(x, "sharding", None)
+    if sharding is not None and len(sharding.device_set) <= 1:
+        sharding = None
+    return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding)
+
+
+class CachedProgram:
+    """A jitted function of pytrees, run through a serialized copy kept in ``directory``.
+
+    Args:
+      fn: the jitted function (``jax.jit(...)``); its inputs and outputs are pytrees of
+        arrays (typed PRNG keys allowed).
+      name: a readable prefix of the cache file names (e.g. ``"episodes-panda"``).
+      key_parts: JSON-serializable description of everything ``fn`` closes over that changes
+        the traced program (the caller knows it: robot digest, spec, config, ...).
+      directory: the cache folder; None runs ``fn`` itself (no serialization).
+
+    ``last_source`` tells what the latest first call did: ``"loaded"`` (from the folder),
+    ``"exported"`` (traced and written), ``"traced"`` (no folder).
+    """
+
+    def __init__(
+        self,
+        fn: Callable,
+        name: str,
+        key_parts: Mapping[str, Any],
+        directory: str | Path | None,
+    ):
+        self.fn = fn
+        self.name = name
+        self.key_parts = json.loads(json.dumps(key_parts, sort_keys=True, default=str))
+        self.directory = None if directory is None else Path(directory)
+        self._compiled: dict[str, Callable] = {}
+        self.last_source: str | None = None
+
+    # -- keys ------------------------------------------------------------------------------
+    def ingredients(self, args: tuple) -> dict[str, Any]:
+        leaves, treedef = jax.tree.flatten(args)
+        return {
+            "name": self.name,
+            "caller": self.key_parts,
+            "inputs": [_leaf_info(x) for x in leaves],
+            "in_tree": _tree_text(treedef),
+            "environment": environment(),
+        }
+
+    @staticmethod
+    def digest(ingredients: Mapping[str, Any]) -> str:
+        text = json.dumps(ingredients, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def path_for(self, digest: str) -> Path:
+        assert self.directory is not None
+        safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in self.name)
+        return self.directory / f"{safe}-{digest[:32]}{SUFFIX}"
+
+    # -- call ------------------------------------------------------------------------------
+    def __call__(self, *args):
+        if self.directory is None:
+            self.last_source = "traced"
+            return self.fn(*args)
+        ingredients = self.ingredients(args)
+        digest = self.digest(ingredients)
+        run = self._compiled.get(digest)
+        if run is None:
+            run = self._load_or_export(args, ingredients, digest)
+            self._compiled[digest] = run
+        return run(args)
+
+    def _load_or_export(self, args, ingredients, digest) -> Callable:
+        path = self.path_for(digest)
+        entry = None
+        if path.exists():
+            entry = self._read(path, ingredients)
+        if entry is None:
+            entry = self._export(args)
+            self._write(path, ingredients, entry)
+            self.last_source = "exported"
+        else:
+            self.last_source = "loaded"
+        exported = jax.export.deserialize(entry["serialized"])
+        call = jax.jit(exported.call)
+        in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
+        out_tree = entry["out_tree"]
+
+        def run(call_args):
+            leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
+            if len(leaves) != len(in_impls):
+                raise ValueError(f"{self.name}: program called with a different input structure")
+            outs = call(*leaves)
+            outs = [_from_data(x, impl) for x, impl in zip(outs, out_impls, strict=True)]
+            return jax.tree.unflatten(out_tree, outs)
+
+        return run
+
+    def _export(self, args) -> dict[str, Any]:
+        leaves, in_tree = jax.tree.flatten(args)
+        in_impls = [str(jax.random.key_impl(x)) if _is_key(x) else None for x in leaves]
+        captured: dict[str, Any] = {}
+
+        def flat_fn(*data):
+            call_args = jax.tree.unflatten(
+                in_tree, [_from_data(x, impl) for x, impl in zip(data, in_impls, strict=True)]
+            )
+            out = self.fn(*call_args)
+            out_leaves, out_tree = jax.tree.flatten(out)
+            captured["out_tree"] = out_tree
+            captured["out_key_impls"] = [
+                str(jax.random.key_impl(x)) if _is_key(x) else None for x in out_leaves
+            ]
+            return [_to_data(x) for x in out_leaves]
+
+        avals = [_abstract(_to_data(x)) for x in leaves]
+        exported = jax.export.export(jax.jit(flat_fn))(*avals)
+        return {
+            "serialized": bytes(exported.serialize()),
+            "in_key_impls": in_impls,
+            "out_key_impls": captured["out_key_impls"],
+            "out_tree": captured["out_tree"],
+        }
+
+    # -- files -----------------------------------------------------------------------------
+    def _read(self, path: Path, ingredients: Mapping[str, Any]) -> dict[str, Any] | None:
+        """The entry at ``path``, or None (with a warning) if it is unusable."""
+        try:
+            raw = path.read_bytes()
+            if not raw.startswith(MAGIC):
+                raise ValueError("not an nsi_jax program file")
+            pos = len(MAGIC)
+            header_len = int.from_bytes(raw[pos : pos + 8], "little")
+            header = json.loads(raw[pos + 8 : pos + 8 + header_len])
+            body = raw[pos + 8 + header_len :]
+            if len(body) != header["body_bytes"]:
+                raise ValueError(f"truncated ({len(body)} of {header['body_bytes']} bytes)")
+            if hashlib.sha256(body).hexdigest() != header["body_sha256"]:
+                raise ValueError("checksum mismatch")
+            if header["ingredients"] != json.loads(json.dumps(ingredients, default=str)):
+                raise ValueError("recorded key ingredients differ")
+            entry = pickle.loads(body)
+            os.utime(path)  # recently used: kept by the pruning
+            return entry
+        except Exception as e:  # any unreadable entry is rebuilt, never fatal
+            warnings.warn(
+                f"nsi_jax program cache: {path.name} unusable ({e}); rebuilding it",
+                ProgramCacheWarning,
+                stacklevel=4,
+            )
+            return None
+
+    def _write(self, path: Path, ingredients: Mapping[str, Any], entry: Mapping) -> None:
+        body = pickle.dumps(dict(entry), protocol=pickle.HIGHEST_PROTOCOL)
+        header = json.dumps(
+            {
+                "ingredients": ingredients,
+                "body_bytes": len(body),
+                "body_sha256": hashlib.sha256(body).hexdigest(),
+                "created_unix_s": time.time(),
+            },
+            default=str,
+        ).encode()
+        tmp = None
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=SUFFIX)
+            with os.fdopen(fd, "wb") as f:
+                f.write(MAGIC + len(header).to_bytes(8, "little") + header + body)
+            os.replace(tmp, path)
+            tmp = None
+            _prune(path.parent)
+        except OSError as e:
+            warnings.warn(
+                f"nsi_jax program cache: cannot write {path} ({e.strerror or e}); "
+                "the next run will trace again",
+                ProgramCacheWarning,
+                stacklevel=4,
+            )
+        finally:
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
+
+
+def _prune(directory: Path, keep: int = MAX_ENTRIES) -> None:
+    files = sorted(directory.glob(f"*{SUFFIX}"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for p in files[keep:]:
+        p.unlink(missing_ok=True)
+
+
+@functools.lru_cache(maxsize=32)
+def robot_digest(robot) -> str:
+    """sha256 of everything of a Robot that a traced program can depend on: the compiled
+    MuJoCo model, the MJX model's arrays, ids, limits and postures."""
+    import mujoco
+
+    h = hashlib.sha256()
+    mj = robot.mj_model
+    buf = np.zeros(mujoco.mj_sizeModel(mj), np.uint8)
+    mujoco.mj_saveModel(mj, None, buf)
+    h.update(buf.tobytes())
+    leaves, treedef = jax.tree.flatten(robot.mjx_model)
+    h.update(_tree_text(treedef).encode())
+    for x in leaves:
+        a = np.asarray(x)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    for field in ("name", "ee_site", "ee_site_id", "ee_body_id", "n", "joint_names"):
+        h.update(repr(getattr(robot, field)).encode())
+    for field in ("q0", "torque_limits", "velocity_limits", "q_limits"):
+        h.update(np.ascontiguousarray(np.asarray(getattr(robot, field), np.float64)).tobytes())
+    return h.hexdigest()

@@ -1,0 +1,217 @@
+"""The serialized-program cache (jax.export): keys, corrupt entries, bit-identical results.
+
+Most checks use a small toy program (cheap to trace and compile); one test runs the real
+episode program of the engine through the cache and compares it with the traced one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nsi_jax
+from nsi_jax import engine, program_cache
+from nsi_jax.episodes import EpisodeSpec
+from nsi_jax.program_cache import CachedProgram, ProgramCacheWarning
+
+
+class Out(NamedTuple):
+    y: jax.Array
+    key: jax.Array
+
+
+def _toy(params, key):
+    noise = jax.random.normal(key, params["w"].shape)
+    return Out(y=jnp.tanh(params["w"] * 3.0 + noise), key=jax.random.split(key)[0])
+
+
+TOY = jax.jit(_toy)
+
+
+def _args():
+    return ({"w": jnp.linspace(-1.0, 1.0, 5, dtype=jnp.float32)}, jax.random.key(3))
+
+
+def _leaves_equal(a, b) -> bool:
+    def data(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        return np.asarray(x)
+
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(data(x), data(y)) for x, y in zip(la, lb, strict=True)
+    )
+
+
+def test_export_then_load_is_bit_identical(tmp_path):
+    args = _args()
+    first = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    out1 = first(*args)
+    assert first.last_source == "exported"
+    assert len(list(tmp_path.glob("toy-*.nsiprog"))) == 1
+    second = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)  # a new process, in effect
+    out2 = second(*args)
+    assert second.last_source == "loaded"
+    plain = TOY(*args)
+    assert isinstance(out2, Out) and jnp.issubdtype(out2.key.dtype, jax.dtypes.prng_key)
+    assert _leaves_equal(out1, plain) and _leaves_equal(out2, plain)
+    # no folder: the function itself
+    none = CachedProgram(TOY, "toy", {"v": 1}, None)
+    assert _leaves_equal(none(*args), plain) and none.last_source == "traced"
+
+
+def test_every_key_ingredient_retraces(tmp_path, monkeypatch):
+    """Changing any ingredient gives a new key, so a new trace and a new file."""
+    args = _args()
+    base = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    base(*args)
+    seen = {base.digest(base.ingredients(args))}
+
+    def fresh_digest(prog, call_args):
+        d = prog.digest(prog.ingredients(call_args))
+        prog(*call_args)
+        assert prog.last_source == "exported", "a changed ingredient must retrace"
+        assert d not in seen
+        seen.add(d)
+
+    # the caller's part (robot digest, spec, config, chunk, ... are passed in here)
+    fresh_digest(CachedProgram(TOY, "toy", {"v": 2}, tmp_path), args)
+    # input shape (chunk size), dtype, pytree structure
+    fresh_digest(
+        CachedProgram(TOY, "toy", {"v": 1}, tmp_path),
+        ({"w": jnp.zeros(6, jnp.float32)}, args[1]),
+    )
+    fresh_digest(
+        CachedProgram(TOY, "toy", {"v": 1}, tmp_path),
+        ({"w": jnp.zeros(5, jnp.int32)}, args[1]),
+    )
+    fresh_digest(
+        CachedProgram(TOY, "toy", {"v": 1}, tmp_path),
+        ({"w": jnp.zeros(5), "extra": jnp.zeros(())}, args[1]),
+    )
+    # environment: versions, package version and source, device count, x64
+    env0 = program_cache.environment()
+    for field, value in (
+        ("jax", "0.0.0"),
+        ("jaxlib", "0.0.0"),
+        ("mujoco", "0.0.0"),
+        ("mujoco_mjx", "0.0.0"),
+        ("nsi_jax", "9.9.9"),
+        ("nsi_jax_source", "edited"),
+        ("device_count", env0["device_count"] + 1),
+        ("x64", not env0["x64"]),
+    ):
+        changed = dict(env0, **{field: value})
+        monkeypatch.setattr(program_cache, "environment", lambda c=changed: c)
+        fresh_digest(CachedProgram(TOY, "toy", {"v": 1}, tmp_path), args)
+    monkeypatch.undo()
+    again = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    again(*args)
+    assert again.last_source == "loaded"
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "garbage", "empty"])
+def test_corrupt_entry_is_rebuilt_with_a_warning(tmp_path, damage):
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)
+    (path,) = tmp_path.glob("toy-*.nsiprog")
+    raw = path.read_bytes()
+    if damage == "truncate":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif damage == "flip":
+        path.write_bytes(raw[:-10] + bytes(b ^ 0xFF for b in raw[-10:]))
+    elif damage == "garbage":
+        path.write_bytes(b"not a program")
+    else:
+        path.write_bytes(b"")
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    with pytest.warns(ProgramCacheWarning, match="rebuilding"):
+        out = prog(*args)
+    assert prog.last_source == "exported"
+    assert _leaves_equal(out, TOY(*args))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ProgramCacheWarning)
+        again = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+        again(*args)
+    assert again.last_source == "loaded"
+
+
+def test_unwritable_folder_warns_and_runs(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    prog = CachedProgram(TOY, "toy", {"v": 1}, blocker / "programs")
+    with pytest.warns(ProgramCacheWarning, match="cannot write"):
+        out = prog(*_args())
+    assert _leaves_equal(out, TOY(*_args()))
+
+
+def test_pruning_keeps_the_newest(tmp_path):
+    for i in range(5):
+        (tmp_path / f"p{i}.nsiprog").write_bytes(b"x")
+    program_cache._prune(tmp_path, keep=3)
+    assert len(list(tmp_path.glob("*.nsiprog"))) == 3
+
+
+def test_robot_digest_sees_the_model(panda):
+    """Same robot → same digest (across loads, since it is used across processes); a changed
+    model or end-effector limit → a different one."""
+    again = nsi_jax.load_robot("panda")
+    assert program_cache.robot_digest(panda) == program_cache.robot_digest(again)
+    heavier = dataclasses.replace(
+        again, mjx_model=again.mjx_model.replace(body_mass=again.mjx_model.body_mass * 1.01)
+    )
+    assert program_cache.robot_digest(heavier) != program_cache.robot_digest(panda)
+    limited = dataclasses.replace(again, torque_limits=again.torque_limits * 0.5)
+    assert program_cache.robot_digest(limited) != program_cache.robot_digest(panda)
+    assert program_cache.robot_digest(nsi_jax.load_robot("iiwa14")) != program_cache.robot_digest(
+        panda
+    )
+
+
+def test_engine_key_parts_follow_spec_config_and_robot(panda, tmp_path):
+    """The episode program's key changes with the spec, the controller config, the envelope
+    decimation and the robot (checked on the key, without tracing each variant)."""
+    spec = EpisodeSpec()
+    cfg = nsi_jax.ControllerConfig()
+    args = (nsi_jax.Gains.default(panda), None)
+    digests = set()
+    variants = [
+        (panda, spec, cfg, 10),
+        (panda, spec.replace(diverge_error_m=0.3), cfg, 10),
+        (panda, spec, dataclasses.replace(cfg, projector="kinematic"), 10),
+        (panda, spec, cfg, 5),
+        (nsi_jax.load_robot("iiwa14"), spec, cfg, 10),
+    ]
+    for robot, s, c, dec in variants:
+        prog = engine.batch_program(robot, s, c, dec, tmp_path)
+        digests.add(prog.digest(prog.ingredients(args)))
+    assert len(digests) == len(variants)
+
+
+def test_engine_through_the_cache_is_bit_identical(panda, tmp_path):
+    """The real episode program: written, then loaded by a fresh CachedProgram (as a new
+    process would), and both equal to the traced program bit for bit."""
+    spec = EpisodeSpec().replace(timing=dataclasses.replace(EpisodeSpec().timing, duration_s=0.03))
+    gains = nsi_jax.Gains.default(panda)
+    key = jax.random.key(11)
+    traced = engine.simulate(panda, gains, spec, key, 3, program_dir=None)
+    cached = engine.simulate(panda, gains, spec, key, 3, program_dir=tmp_path)
+    prog = engine.batch_program(panda, spec, nsi_jax.ControllerConfig(), 10, tmp_path)
+    assert prog.last_source == "exported"
+    assert len(list(tmp_path.glob("episodes-panda-*.nsiprog"))) == 1
+    fresh = CachedProgram(prog.fn, prog.name, prog.key_parts, tmp_path)
+    eps = engine.sample_program(panda, spec, tmp_path)(key, jnp.arange(3))
+    loaded = fresh(gains, eps)
+    assert fresh.last_source == "loaded"
+    for name in traced.metrics._fields:
+        a, b = getattr(traced.metrics, name), getattr(cached.metrics, name)
+        assert np.array_equal(a, b), name
+        assert np.array_equal(a, np.asarray(getattr(loaded.metrics, name))), name
+    assert np.array_equal(traced.envelope, cached.envelope)
