@@ -166,9 +166,18 @@ def _null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
 
 
 def episode_fn(
-    robot: Robot, spec: EpisodeSpec, config: ControllerConfig, decimate: int
+    robot: Robot,
+    spec: EpisodeSpec,
+    config: ControllerConfig,
+    decimate: int,
+    remat: bool = False,
 ) -> Callable[[Gains, Episodes], EpisodeOutput]:
-    """The pure function simulating ONE episode (vmap it). Static: robot, spec, config."""
+    """The pure function simulating ONE episode (vmap it). Static: robot, spec, config.
+
+    ``remat``: wrap each window of ``decimate`` steps in ``jax.checkpoint``, so reverse-mode
+    gradients store one carry per window instead of every step's residuals (memory bounded
+    by the horizon / decimate; each window is recomputed once in the backward pass).
+    """
     T = spec.timing.steps
     n_outer = -(-T // decimate)
     max_delay = spec.sensing.delay_steps[1]
@@ -258,6 +267,8 @@ def episode_fn(
                 spec.settle_band_m,
                 onset,
                 window_end,
+                tau_commanded=tm.g + cs_new.tau_cmd if cfg.gravity_compensation else cs_new.tau_cmd,
+                torque_limits=limits,
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)
@@ -278,6 +289,9 @@ def episode_fn(
             carry, env = jax.lax.scan(control_step, carry, steps)
             return carry, jnp.max(env, axis=0)
 
+        if remat:  # reverse mode keeps one carry per window and recomputes its steps
+            window = jax.checkpoint(window)
+
         buf0 = jnp.tile(g0, (L, 1))
         carry0 = (
             d0,
@@ -290,7 +304,7 @@ def episode_fn(
         )
         carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
-        out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step)
+        out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)
         return EpisodeOutput(metrics=out, envelope=env)
 
     return run

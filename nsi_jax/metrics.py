@@ -27,6 +27,8 @@ class Accumulator(NamedTuple):
     peak_tau: jax.Array  # (n,) max |τ| [Nm]
     peak_tau_rate: jax.Array  # (n,) max |τ̇| [Nm/s]
     saturated_steps: jax.Array  # () steps with any joint at its limit
+    sum_sq_tau_rate: jax.Array  # () Σ Σ_j (τ̇_j / τ_max,j)² [1/s²]
+    sum_excess: jax.Array  # () Σ Σ_j max(|τ_cmd,j| / τ_max,j − 0.9, 0)² (before clipping)
     e_at_onset: jax.Array  # (k,) |e_p| at the onset of push j [m]
     last_exceed: jax.Array  # (k,) last step in push j's window off its onset error by > band
 
@@ -44,6 +46,8 @@ def init(n: int, k: int, dtype=jnp.float32) -> Accumulator:
         peak_tau=jnp.zeros(n, dtype),
         peak_tau_rate=jnp.zeros(n, dtype),
         saturated_steps=jnp.zeros((), jnp.int32),
+        sum_sq_tau_rate=z,
+        sum_excess=z,
         e_at_onset=jnp.zeros(k, dtype),
         last_exceed=jnp.full(k, -1, jnp.int32),
     )
@@ -62,12 +66,24 @@ def update(
     band_m: float,
     window_start: jax.Array,
     window_end: jax.Array,
+    tau_commanded: jax.Array | None = None,
+    torque_limits: jax.Array | None = None,
 ) -> Accumulator:
     """Add one control step (ignored where ``valid`` is False). Errors are vectors; the
     settling windows of the pushes are ``[window_start_j, window_end_j)`` in steps. A push has
     settled when |e_p| is back within ``band_m`` of its value at the push onset (so a steady
-    offset, e.g. from an unknown payload, does not count as unsettled)."""
+    offset, e.g. from an unknown payload, does not count as unsettled).
+
+    ``tau_commanded`` (n,): the torque the law asked for before saturation, and
+    ``torque_limits`` (n,): for the smooth effort and saturation terms of a tuning loss
+    (torque rate relative to the limit, and the squared excess over 90 % of the limit)."""
     v = valid.astype(e_pos.dtype)
+    if torque_limits is None:
+        sq_rate = excess = jnp.zeros((), e_pos.dtype)
+    else:
+        sq_rate = jnp.sum((tau_rate / torque_limits) ** 2)
+        over = jnp.abs(tau if tau_commanded is None else tau_commanded) / torque_limits - 0.9
+        excess = jnp.sum(jnp.maximum(over, 0.0) ** 2)
     ep, er, en = (jnp.sqrt(jnp.sum(x * x) + 1e-30) for x in (e_pos, e_rot, e_null))
     in_window = (step >= window_start) & (step < window_end)
     e_at_onset = jnp.where(step == window_start, ep, acc.e_at_onset)
@@ -83,6 +99,9 @@ def update(
         peak_tau=jnp.maximum(acc.peak_tau, v * jnp.abs(tau)),
         peak_tau_rate=jnp.maximum(acc.peak_tau_rate, v * jnp.abs(tau_rate)),
         saturated_steps=acc.saturated_steps + (valid & saturated).astype(jnp.int32),
+        sum_sq_tau_rate=acc.sum_sq_tau_rate + jnp.where(valid, sq_rate, 0.0),
+        # a non-finite command reaches the plant only after the delay (then flagged diverged)
+        sum_excess=acc.sum_excess + jnp.where(valid & jnp.isfinite(excess), excess, 0.0),
         e_at_onset=e_at_onset,
         last_exceed=jnp.where(exceed, step, acc.last_exceed),
     )
@@ -96,6 +115,10 @@ class EpisodeMetrics(NamedTuple):
     any joint saturated. settle_time_s (k,): time from the end of push j until the position
     error stays inside the band (0 if it never left; the window length if it never
     settled); settled (k,) bool. diverged: bool; diverged_step: first bad step (-1 if none).
+    rms_tau_rate_rel_s: RMS over steps and joints of τ̇_j / τ_max,j [1/s]. torque_excess: mean
+    over steps of Σ_j max(|τ_cmd,j| / τ_max,j − 0.9, 0)², commanded torque before clipping
+    (smooth, nonzero while saturated). completed_fraction: share of the episode's steps that
+    were counted (1 unless it diverged).
     """
 
     rms_pos_m: jax.Array
@@ -111,6 +134,9 @@ class EpisodeMetrics(NamedTuple):
     settled: jax.Array
     diverged: jax.Array
     diverged_step: jax.Array
+    rms_tau_rate_rel_s: jax.Array
+    torque_excess: jax.Array
+    completed_fraction: jax.Array
 
 
 def finalize(
@@ -120,9 +146,13 @@ def finalize(
     window_end: jax.Array,
     diverged: jax.Array,
     diverged_step: jax.Array,
+    total_steps: int | None = None,
 ) -> EpisodeMetrics:
-    """Per-episode metrics from an accumulator (one episode)."""
+    """Per-episode metrics from an accumulator (one episode); ``total_steps``: the episode's
+    length (for ``completed_fraction``)."""
     steps = jnp.maximum(acc.steps, 1).astype(acc.sum_sq_pos.dtype)
+    n_joints = acc.peak_tau.shape[-1]
+    total = steps if total_steps is None else jnp.asarray(total_steps, steps.dtype)
     settled = acc.last_exceed < window_end - 1
     settle_steps = jnp.where(acc.last_exceed < 0, 0, jnp.maximum(acc.last_exceed + 1 - push_end, 0))
     return EpisodeMetrics(
@@ -139,6 +169,9 @@ def finalize(
         settled=settled & ~diverged,
         diverged=diverged,
         diverged_step=diverged_step,
+        rms_tau_rate_rel_s=jnp.sqrt(acc.sum_sq_tau_rate / (steps * n_joints)),
+        torque_excess=acc.sum_excess / steps,
+        completed_fraction=acc.steps.astype(steps.dtype) / total,
     )
 
 
