@@ -313,9 +313,14 @@ def _bench(args: argparse.Namespace) -> int:
     return int(mod.main(args.rest) or 0)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extend=None) -> argparse.ArgumentParser:
+    """The parser of the nsi_jax commands; ``extend(subparsers)`` adds more (the installed
+    ``nsi-jax`` command is :func:`tuning.cli.main`, which adds ``tune``: nsi_jax never
+    imports tuning)."""
     p = _Parser(prog="nsi-jax", description="Null-space Cartesian impedance control in JAX + MJX.")
     sub = p.add_subparsers(dest="command", required=True)
+    if extend is not None:
+        extend(sub)
     s = sub.add_parser("info", help="versions, devices, XLA flag state, built-in robots")
     s.set_defaults(func=_info)
     s = sub.add_parser(
@@ -353,11 +358,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, extend=None) -> int:
     import nsi_jax  # noqa: F401  (sets the XLA flag before jax starts; imports no jax)
     from nsi_jax.errors import NsiJaxError
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(extend).parse_args(argv)
     try:
         return int(args.func(args))
     except NsiJaxError as e:

@@ -1,0 +1,291 @@
+"""The installed ``nsi-jax`` command: nsi_jax's commands plus ``tune``.
+
+It lives here because ``tune`` needs both packages and nsi_jax must never import tuning:
+:func:`main` builds :func:`nsi_jax.cli.build_parser` and adds the ``tune`` sub-command, so
+``python -m nsi_jax.cli`` keeps working without this package.
+
+``nsi-jax tune --robot panda --out runs/panda`` tunes the default gains on the default scenario
+(:data:`tuning.objective.DEFAULT_SPEC`) and writes ``gains.yaml`` (canonical format, provenance
+in ``meta``), ``metrics.json`` (``heldout.before`` / ``heldout.after`` on the same episodes,
+history, timings), ``loss.png``, ``before_after.png`` and ``checkpoint.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from nsi_jax import cli as base
+
+OUTPUTS = ("gains.yaml", "metrics.json", "loss.png", "before_after.png")
+
+
+def add_tune(sub) -> None:
+    s = sub.add_parser(
+        "tune",
+        help="tune stiffness and damping by gradient on batched disturbance episodes",
+        description="Tune the impedance gains by gradient through the simulated closed loop; "
+        "writes gains.yaml, metrics.json, loss.png, before_after.png and checkpoint.npz to --out.",
+    )
+    s.add_argument("--robot", default="panda", help="built-in name or model path (panda)")
+    s.add_argument("--out", required=True, help="output folder (new or empty; or --resume)")
+    s.add_argument("--spec", default=None, help="EpisodeSpec YAML (default: the tuning scenario)")
+    s.add_argument("--objective", default=None, help="objective weights YAML (defaults)")
+    s.add_argument("--gains", default=None, help="start from these canonical gains (defaults)")
+    s.add_argument("--steps", type=int, default=40, help="Adam steps (40)")
+    s.add_argument("--batch", type=int, default=32, help="episodes per minibatch (32)")
+    s.add_argument("--heldout", type=int, default=64, help="held-out episodes (64)")
+    s.add_argument("--eval-every", type=int, default=10, help="steps between evaluations (10)")
+    s.add_argument("--lr", type=float, default=0.15, help="peak learning rate in θ units (0.15)")
+    s.add_argument("--duration", type=float, default=None, help="episode length [s] (spec's)")
+    s.add_argument("--seed", type=int, default=0, help="minibatch seed (0; held-out: +1000003)")
+    s.add_argument("--param", default="diagonal", help="diagonal | full")
+    s.add_argument(
+        "--freeze",
+        default="",
+        help="comma-separated groups to keep fixed: task_stiffness, task_damping, "
+        "null_stiffness, null_damping",
+    )
+    s.add_argument("--risk", default="mean", help="mean | cvar:ALPHA (mean of the worst ALPHA)")
+    s.add_argument("--mode", default="reverse", help="gradient mode: reverse | forward")
+    s.add_argument("--resume", action="store_true", help="continue from --out/checkpoint.npz")
+    s.add_argument("--overwrite", action="store_true", help="allow a non-empty --out")
+    s.add_argument("--no-cache", action="store_true", help="no caches (trace, compile anew)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.set_defaults(func=_tune)
+
+
+def _check_args(args) -> None:
+    """Everything that needs no jax, before jax starts."""
+    from nsi_jax.errors import ConfigError
+
+    from .risk import parse_risk
+
+    for name in ("steps", "batch", "heldout", "eval_every"):
+        v = getattr(args, name)
+        if v < 1:
+            raise ConfigError(f"--{name.replace('_', '-')}: must be >= 1, got {v}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ConfigError(f"--lr: must be > 0, got {args.lr}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
+    if args.param not in ("diagonal", "full"):
+        raise ConfigError(f"--param: 'diagonal' or 'full', got {args.param!r}")
+    if args.mode not in ("reverse", "forward"):
+        raise ConfigError(f"--mode: 'reverse' or 'forward', got {args.mode!r}")
+    try:
+        parse_risk(args.risk)
+    except ConfigError as e:
+        raise ConfigError(f"--risk: {e}") from e
+    groups = ("task_stiffness", "task_damping", "null_stiffness", "null_damping")
+    frozen = [g.strip() for g in args.freeze.split(",") if g.strip()]
+    unknown = [g for g in frozen if g not in groups]
+    if unknown:
+        raise ConfigError(f"--freeze: unknown group(s) {unknown}; groups: {list(groups)}")
+    if set(frozen) == set(groups):
+        raise ConfigError("--freeze: every group is frozen, nothing to tune; leave one free")
+    for name in ("spec", "objective", "gains"):
+        path = getattr(args, name)
+        if path is not None and not Path(path).expanduser().is_file():
+            raise ConfigError(f"--{name}: file '{path}' not found")
+    out = Path(args.out).expanduser()
+    if args.resume:
+        if not (out / "checkpoint.npz").is_file():
+            raise ConfigError(
+                f"--resume: no checkpoint at '{out / 'checkpoint.npz'}'; run without --resume"
+            )
+    else:
+        base._check_out_dir(out, args.overwrite, create=False)
+
+
+def _tune(args: argparse.Namespace) -> int:
+    _check_args(args)
+    t_process = time.perf_counter()
+    import dataclasses
+
+    import jax
+    import yaml
+
+    import nsi_jax
+    from nsi_jax.episodes import EpisodeSpec, push_body_ids
+    from nsi_jax.errors import ConfigError
+    from nsi_jax.gains_io import load_gains, save_gains
+    from nsi_jax.report import _jsonable, _write_text, versions
+
+    from . import objective as obj
+    from . import report
+    from .params import Parameterization
+    from .tuner import CHECKPOINT, TuneInterrupted, Tuner, TuneSettings
+
+    out = Path(args.out).expanduser()
+    cache_root = base.setup_compilation_cache(not args.no_cache)
+    robot = base._load_robot(args.robot)
+    spec = obj.DEFAULT_SPEC
+    if args.spec is not None:
+        try:
+            spec = EpisodeSpec.from_yaml(args.spec)
+        except ConfigError as e:
+            raise ConfigError(f"--spec: {e}") from e
+    if args.duration is not None:
+        spec = spec.replace(timing=dataclasses.replace(spec.timing, duration_s=args.duration))
+    try:
+        push_body_ids(robot, spec)
+    except ConfigError as e:
+        raise ConfigError(f"--spec: {e}") from e
+    objective = obj.ObjectiveSpec()
+    if args.objective is not None:
+        try:
+            data = yaml.safe_load(Path(args.objective).read_text()) or {}
+            objective = obj.ObjectiveSpec.from_dict(data.get("objective", data))
+        except (ConfigError, yaml.YAMLError, AttributeError) as e:
+            raise ConfigError(f"--objective: {e}") from e
+    frozen = tuple(g.strip() for g in args.freeze.split(",") if g.strip())
+    try:
+        param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen)
+    except ConfigError as e:
+        raise ConfigError(f"--param/--freeze: {e}") from e
+    if args.gains is not None:
+        try:
+            start = load_gains(args.gains, robot)
+        except ConfigError as e:
+            raise ConfigError(f"--gains: {e}") from e
+    else:
+        start = nsi_jax.Gains.default(robot)
+    try:
+        theta0 = param.init_theta(start)
+    except ConfigError as e:
+        raise ConfigError(f"--gains: {e}") from e
+    settings = TuneSettings(
+        steps=args.steps,
+        batch=args.batch,
+        heldout=args.heldout,
+        eval_every=args.eval_every,
+        learning_rate=args.lr,
+        seed=args.seed,
+        mode=args.mode,
+    )
+    problem = obj.make_problem(robot, param, spec, objective, risk=args.risk)
+    tuner = Tuner(problem, settings)
+    state = tuner.initial_state(theta0)
+    ckpt = out / CHECKPOINT
+    if args.resume:
+        from .tuner import fingerprint, load_checkpoint
+
+        state = load_checkpoint(ckpt, state, fingerprint(problem, settings))
+    else:
+        base._check_out_dir(out, args.overwrite)
+
+    print(
+        f"nsi-jax tune: robot={robot.name} param={args.param} ({param.num_params()} free) "
+        f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
+        f"heldout={settings.heldout} horizon={spec.timing.duration_s:g} s "
+        f"devices={len(jax.devices())} cache={cache_root or 'off'}"
+        + (f" resuming at step {state.step}" if args.resume else ""),
+        flush=True,
+    )
+    bar = _bar(settings.steps, state.step, enabled=not args.no_progress)
+    timings = {"first_step_incl_compile_s": None}
+
+    def on_step(st, entry):
+        if timings["first_step_incl_compile_s"] is None:
+            timings["first_step_incl_compile_s"] = entry["wall_s"]
+            bar.set_description("tuning")
+        post = {"loss": f"{entry['loss']:.4g}" if entry["loss"] is not None else "nan"}
+        if "heldout_loss" in entry:
+            post["held-out"] = f"{entry['heldout_loss']:.4g}"
+        bar.set_postfix(post, refresh=False)
+        bar.update(1)
+
+    try:
+        state = tuner.run(state, checkpoint=ckpt, on_step=on_step)
+    except TuneInterrupted as e:
+        bar.close()
+        argv = " ".join(sys.argv[1:]) if sys.argv[1:] else f"tune --out {args.out}"
+        if "--resume" not in argv:
+            argv += " --resume"
+        print(f"nsi-jax: {e}; resume with: nsi-jax {argv}", file=sys.stderr)
+        return 130
+    finally:
+        bar.close()
+
+    # held-out before (the start gains) and after (the best θ), same episodes
+    loss_before, res_before = tuner.evaluate(theta0)
+    loss_after, res_after = tuner.evaluate(state.best_theta)
+    before = report.summary(loss_before, res_before.metrics)
+    after = report.summary(loss_after, res_after.metrics)
+    print(report.table(before, after))
+    tuned = tuner.gains(state.best_theta)
+    provenance = {
+        "nsi_jax": nsi_jax.__version__,
+        "tool": "nsi-jax tune",
+        "seed": settings.seed,
+        "heldout_seed": settings.heldout_seed,
+        "settings": settings.to_dict(),
+        "parameterization": {"kind": param.kind, "freeze": sorted(param.freeze)},
+        "risk": args.risk,
+        "best_step": state.best_step,
+        "spec": spec.to_dict(),
+        "objective": objective.to_dict(),
+        "heldout": {"before": before, "after": after},
+    }
+    provenance = json.loads(json.dumps(_jsonable(provenance)))
+    paths = []
+    save_gains(out / "gains.yaml", tuned, robot, overwrite=True, meta=provenance)
+    paths.append("gains.yaml")
+    doc = {
+        "heldout": {"before": before, "after": after},
+        "best_step": state.best_step,
+        "skipped_steps": state.skipped,
+        "history": state.history,
+        "settings": settings.to_dict(),
+        "robot": robot.name,
+        "versions": versions(),
+        "devices": [str(d) for d in jax.devices()],
+        "timings_s": {
+            "process": time.perf_counter() - t_process,
+            "tuning_loop": state.wall_s,
+            **timings,
+        },
+    }
+    _write_text(out / "metrics.json", json.dumps(_jsonable(doc), indent=2) + "\n")
+    paths.append("metrics.json")
+    report.save_png(report.loss_figure(state.history), out / "loss.png")
+    report.save_png(
+        report.before_after_figure(res_before, res_after, ("start gains", "tuned")),
+        out / "before_after.png",
+    )
+    paths += ["loss.png", "before_after.png"]
+    print(
+        f"held-out loss {loss_before:.4g} -> {loss_after:.4g} "
+        f"({100 * (loss_after - loss_before) / loss_before:+.0f} %), best at step "
+        f"{state.best_step}; {time.perf_counter() - t_process:.0f} s; wrote {', '.join(paths)} "
+        f"to {out}"
+    )
+    return 0
+
+
+def _bar(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit="step",
+        desc="compiling + first step",
+        disable=not enabled,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return base.main(argv, extend=add_tune)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

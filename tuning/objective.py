@@ -1,0 +1,284 @@
+"""The tuning objective: a per-episode loss from the engine's in-scan accumulators, aggregated
+over a minibatch of episodes by mean or CVaR, and its gradient through the closed loop.
+
+Per episode (no per-step histories; everything comes from :class:`nsi_jax.metrics.EpisodeMetrics`):
+
+``L = w_p (e_p/s_p)² + w_r (e_r/s_r)² + w_n (e_n/s_n)² + w_e (τ̇_rel/s_e)² + w_s X + w_d (1 − c)``
+
+* e_p, e_r, e_n: RMS position [m], rotation [rad] and null-space [rad] error over the episode.
+  An episode that diverged counts its missing steps at the divergence threshold
+  (``e_p² ← c·e_p² + (1 − c)·diverge_error_m²``, c = completed fraction), so it is never
+  better than one that held on.
+* τ̇_rel: RMS over steps and joints of the torque rate relative to each joint's torque limit
+  [1/s] (the effort term: what a stiff, noisy or delayed loop costs the motors).
+* X: mean over steps of Σ_j max(|τ_cmd,j|/τ_max,j − 0.9, 0)², the commanded torque before
+  clipping (a smooth saturation penalty with a gradient even while the torque is clipped).
+* w_d (1 − c): a flat penalty for the steps lost to divergence.
+
+The gradient is computed per episode (``vmap`` of ``value_and_grad``; costs the same as the
+gradient of the sum) and combined with the risk weights (∂ aggregate / ∂ loss_i: 1/B for the
+mean, 1/k on the worst k for CVaR). An episode whose gradient is not finite (it blew up inside
+the step) contributes zero and is counted, so one bad episode never turns the minibatch
+gradient into NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nsi_jax import engine
+from nsi_jax.config import from_dict, to_dict
+from nsi_jax.controller import ControllerConfig
+from nsi_jax.episodes import EpisodeSpec, PushSpec, RandomizationSpec, SensingSpec, TimingSpec
+from nsi_jax.errors import ConfigError
+from nsi_jax.metrics import EpisodeMetrics
+from nsi_jax.robot import Robot
+
+from .params import Parameterization, Theta
+from .risk import Risk, aggregate, parse_risk
+
+# The default tuning scenario: the engine's default pushes on the links from the elbow outward,
+# plus what a real torque loop has: 0-2 ms of delay, joint velocity noise, a payload the
+# controller does not know, torque limits and Franka's 1000 Nm/s torque-rate limiter.
+DEFAULT_SPEC = EpisodeSpec(
+    timing=TimingSpec(duration_s=1.0),
+    pushes=PushSpec(count=1, force_N=(10.0, 40.0), onset_s=(0.1, 0.5), duration_s=(0.05, 0.2)),
+    randomization=RandomizationSpec(payload_mass_kg=(0.0, 1.0), payload_com_m=0.05),
+    sensing=SensingSpec(
+        delay_steps=(0, 2),
+        q_noise_rad=1e-4,
+        qdot_noise_rad_s=5e-3,
+        saturate=True,
+        torque_rate_limit_Nm_per_s=1000.0,
+    ),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveSpec:
+    """Weights and scales of the per-episode loss (module docstring); YAML section
+    ``objective``. Scales are the error that costs as much as the weight: 1 mm, 1 deg, 0.05 rad
+    of posture drift, a torque rate of 1 torque limit per second."""
+
+    position_scale_m: float = 1e-3
+    rotation_scale_rad: float = float(np.deg2rad(1.0))
+    null_scale_rad: float = 0.05
+    effort_scale_per_s: float = 1.0
+    w_position: float = 1.0
+    w_rotation: float = 1.0
+    w_null: float = 0.1
+    w_effort: float = 1.0
+    w_saturation: float = 100.0
+    w_divergence: float = 100.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            ok = v > 0 if f.name.endswith(("_m", "_rad", "_s")) else v >= 0
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and ok):
+                need = "> 0" if f.name.endswith(("_m", "_rad", "_s")) else ">= 0"
+                raise ConfigError(f"objective.{f.name}: must be a finite number {need}, got {v!r}")
+
+    @staticmethod
+    def from_dict(data: dict) -> ObjectiveSpec:
+        return from_dict(ObjectiveSpec, data, where="objective")
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+
+class LossTerms(NamedTuple):
+    """Per-episode loss and its parts (leading batch axis when batched)."""
+
+    loss: jax.Array
+    position: jax.Array
+    rotation: jax.Array
+    null: jax.Array
+    effort: jax.Array
+    saturation: jax.Array
+    divergence: jax.Array
+
+
+def episode_loss(m: EpisodeMetrics, objective: ObjectiveSpec, diverge_error_m: float) -> LossTerms:
+    """The loss of one episode (or a batch: elementwise) from its metrics."""
+    o = objective
+    c = m.completed_fraction
+    pos_ms = c * m.rms_pos_m**2 + (1.0 - c) * diverge_error_m**2
+    position = o.w_position * pos_ms / o.position_scale_m**2
+    rotation = o.w_rotation * (m.rms_rot_rad / o.rotation_scale_rad) ** 2
+    null = o.w_null * (m.rms_null_rad / o.null_scale_rad) ** 2
+    effort = o.w_effort * (m.rms_tau_rate_rel_s / o.effort_scale_per_s) ** 2
+    saturation = o.w_saturation * m.torque_excess
+    divergence = o.w_divergence * (1.0 - c)
+    loss = position + rotation + null + effort + saturation + divergence
+    return LossTerms(loss, position, rotation, null, effort, saturation, divergence)
+
+
+class GradOutput(NamedTuple):
+    """One minibatch: aggregated loss, gradient w.r.t. θ, per-episode terms, bad-gradient
+    count (episodes whose own gradient was not finite and was left out)."""
+
+    loss: jax.Array
+    grad: Any
+    terms: LossTerms
+    nonfinite_episodes: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything static about a tuning problem (hashable: close over it in jit)."""
+
+    robot: Robot
+    param: Parameterization
+    spec: EpisodeSpec
+    objective: ObjectiveSpec = ObjectiveSpec()
+    config: ControllerConfig = ControllerConfig()
+    risk: Risk = Risk("mean")
+    decimate: int = 10
+
+    def key_parts(self) -> dict[str, Any]:
+        """What the traced programs depend on (for the serialized-program cache)."""
+        from nsi_jax.program_cache import robot_digest
+
+        return {
+            "robot": robot_digest(self.robot),
+            "param": repr(self.param),
+            "spec": self.spec.to_dict(),
+            "objective": self.objective.to_dict(),
+            "config": dataclasses.asdict(self.config),
+            "risk": str(self.risk),
+            "decimate": self.decimate,
+        }
+
+
+def _tree_all_finite(tree) -> jax.Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def value_and_grad_fn(problem: Problem, mode: str = "reverse") -> Callable:
+    """``(θ, episodes (B,), valid (B,) bool) -> GradOutput`` (pure; jit it at the edge).
+
+    mode: "reverse" (``jax.checkpoint`` around each window of ``decimate`` steps: memory
+    bounded by horizon / decimate carries per episode) or "forward" (``jacfwd`` over the free
+    parameters; cheaper only for very few parameters).
+    """
+    if mode not in ("reverse", "forward"):
+        raise ConfigError(f"mode: 'reverse' or 'forward', got {mode!r}")
+    p = problem
+    run = engine.episode_fn(p.robot, p.spec, p.config, p.decimate, remat=mode == "reverse")
+
+    def one(theta: Theta, ep) -> tuple[jax.Array, LossTerms]:
+        out = run(p.param.to_gains(theta), ep)
+        terms = episode_loss(out.metrics, p.objective, p.spec.diverge_error_m)
+        return terms.loss, terms
+
+    if mode == "reverse":
+        per_episode = jax.value_and_grad(one, has_aux=True)
+    else:
+
+        def per_episode(theta, ep):
+            (loss, terms), grad = _jacfwd_with_aux(one, theta, ep)
+            return (loss, terms), grad
+
+    def f(theta: Theta, episodes, valid: jax.Array) -> GradOutput:
+        (losses, terms), grads = jax.vmap(per_episode, in_axes=(None, 0))(theta, episodes)
+        finite = jax.vmap(_tree_all_finite)(grads) & jnp.isfinite(losses)
+        safe_losses = jnp.where(valid & jnp.isfinite(losses), losses, 0.0)
+        value = aggregate(safe_losses, p.risk, valid & jnp.isfinite(losses))
+        weights = jax.grad(lambda x: aggregate(x, p.risk, valid & jnp.isfinite(losses)))(
+            jax.lax.stop_gradient(safe_losses)
+        )
+        weights = jnp.where(finite & valid, weights, 0.0)
+
+        def combine(g):
+            g = jnp.where(finite.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
+            return jnp.tensordot(weights, g, axes=1)
+
+        grad = jax.tree.map(combine, grads)
+        bad = jnp.sum((valid & ~finite).astype(jnp.int32))
+        return GradOutput(loss=value, grad=grad, terms=terms, nonfinite_episodes=bad)
+
+    return f
+
+
+def _jacfwd_with_aux(fn, theta, ep):
+    """Forward-mode value and gradient of a scalar ``fn(θ, ep) -> (loss, aux)``."""
+    leaves, treedef = jax.tree.flatten(theta)
+    sizes = [int(np.prod(x.shape)) for x in leaves]
+    total = sum(sizes)
+    flat = jnp.concatenate([jnp.ravel(x) for x in leaves])
+
+    def unflat(v):
+        parts, i = [], 0
+        for x, s in zip(leaves, sizes, strict=True):
+            parts.append(v[i : i + s].reshape(x.shape))
+            i += s
+        return jax.tree.unflatten(treedef, parts)
+
+    def scalar(v):
+        loss, aux = fn(unflat(v), ep)
+        return loss, aux
+
+    def jvp(t):
+        (loss, aux), (dloss, _) = jax.jvp(scalar, (flat,), (t,))
+        return loss, aux, dloss
+
+    eye = jnp.eye(total, dtype=flat.dtype)
+    losses, auxes, d = jax.vmap(jvp)(eye)
+    aux = jax.tree.map(lambda a: a[0], auxes)
+    return (losses[0], aux), unflat(d)
+
+
+def loss_fn(problem: Problem) -> Callable:
+    """Forward only: ``(θ, episodes, valid) -> (aggregated loss, LossTerms (B,))``."""
+    p = problem
+    run = jax.vmap(engine.episode_fn(p.robot, p.spec, p.config, p.decimate), in_axes=(None, 0))
+
+    def f(theta, episodes, valid):
+        out = run(p.param.to_gains(theta), episodes)
+        terms = episode_loss(out.metrics, p.objective, p.spec.diverge_error_m)
+        ok = valid & jnp.isfinite(terms.loss)
+        return aggregate(jnp.where(ok, terms.loss, 0.0), p.risk, ok), terms
+
+    return f
+
+
+def heldout_loss(problem: Problem, metrics: EpisodeMetrics) -> tuple[float, LossTerms]:
+    """Aggregated loss and per-episode terms of host-side metrics (e.g. ``simulate``'s)."""
+    terms = episode_loss(
+        jax.tree.map(jnp.asarray, metrics), problem.objective, problem.spec.diverge_error_m
+    )
+    ok = jnp.isfinite(terms.loss)
+    value = aggregate(jnp.where(ok, terms.loss, 0.0), problem.risk, ok)
+    return float(value), jax.tree.map(np.asarray, terms)
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_value_and_grad(problem: Problem, mode: str = "reverse"):
+    return jax.jit(value_and_grad_fn(problem, mode))
+
+
+def make_problem(
+    robot: Robot,
+    param: Parameterization,
+    spec: EpisodeSpec | None = None,
+    objective: ObjectiveSpec | None = None,
+    config: ControllerConfig | None = None,
+    risk: str | Risk = "mean",
+) -> Problem:
+    return Problem(
+        robot=robot,
+        param=param,
+        spec=DEFAULT_SPEC if spec is None else spec,
+        objective=ObjectiveSpec() if objective is None else objective,
+        config=ControllerConfig() if config is None else config,
+        risk=parse_risk(risk),
+    )

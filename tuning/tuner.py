@@ -1,0 +1,351 @@
+"""The tuning loop: fresh minibatches, Adam, held-out evaluation, the best θ, checkpoints.
+
+Step k draws its minibatch from ``fold_in(train_key, k)``, so a run is a pure function of its
+settings: a resumed run replays exactly what an uninterrupted one does, bit for bit. Every
+``eval_every`` steps (and at the first and last) the current θ is evaluated on a fixed
+held-out set (another seed) and the best θ so far is kept; a checkpoint (θ, Adam state, step,
+best θ, history) is then written atomically. A non-finite minibatch gradient skips the update
+and is counted. Ctrl-C writes a checkpoint of the last finished step and raises
+:class:`TuneInterrupted` (the command line says how to resume).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from nsi_jax import cache, engine
+from nsi_jax.errors import ConfigError, NsiJaxError
+from nsi_jax.program_cache import CachedProgram
+
+from . import adam as adam_lib
+from .objective import Problem, compiled_value_and_grad, heldout_loss
+
+CHECKPOINT = "checkpoint.npz"
+CHECKPOINT_VERSION = 1
+
+
+class TuneInterrupted(NsiJaxError):
+    """Ctrl-C during tuning; a checkpoint of the last finished step was written."""
+
+    def __init__(self, message: str, checkpoint: Path, step: int):
+        super().__init__(message)
+        self.checkpoint = checkpoint
+        self.step = step
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    """How to tune. steps: Adam steps; batch: episodes per minibatch; heldout: held-out
+    episodes; eval_every: steps between held-out evaluations (and checkpoints);
+    learning_rate: peak Adam step in θ units (cosine decay to 10 % over the run, 10 % warm-up);
+    clip_global_norm: gradient clipping (None: off); seed: minibatch seed (the held-out set
+    uses ``seed + 1_000_003``); mode: "reverse" | "forward"."""
+
+    steps: int = 40
+    batch: int = 32
+    heldout: int = 64
+    eval_every: int = 10
+    learning_rate: float = 0.15
+    clip_global_norm: float | None = 10.0
+    seed: int = 0
+    mode: str = "reverse"
+
+    def __post_init__(self):
+        for f in ("steps", "batch", "heldout", "eval_every"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{f}: must be a positive integer, got {v!r}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
+        if self.mode not in ("reverse", "forward"):
+            raise ConfigError(f"mode: 'reverse' or 'forward', got {self.mode!r}")
+
+    @property
+    def heldout_seed(self) -> int:
+        return self.seed + 1_000_003
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class TuneState(NamedTuple):
+    """Everything a run needs to go on (host side)."""
+
+    theta: Any
+    opt_state: adam_lib.AdamState
+    step: int  # steps finished
+    best_theta: Any
+    best_loss: float
+    best_step: int
+    skipped: int
+    history: list  # dicts: step, loss, heldout_loss (at evaluations), wall_s, skipped
+    wall_s: float
+
+
+def optimizer(settings: TuneSettings) -> adam_lib.Optimizer:
+    warm = max(1, settings.steps // 10)
+    lr = adam_lib.warmup_cosine(
+        settings.learning_rate, warm, max(settings.steps, warm + 1), 0.1, 0.1
+    )
+    return adam_lib.adam(lr, clip_global_norm=settings.clip_global_norm)
+
+
+def fingerprint(problem: Problem, settings: TuneSettings) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed."""
+    parts = problem.key_parts()
+    return {"problem": parts, "settings": settings.to_dict()}
+
+
+def _digest(doc: Any) -> str:
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# -- checkpoints ---------------------------------------------------------------------------
+
+
+def save_checkpoint(path: Path, state: TuneState, fp: dict[str, Any]) -> Path:
+    """Write the state atomically (temporary file in the same folder, then rename)."""
+    leaves = jax.tree.leaves((state.theta, state.opt_state, state.best_theta))
+    meta = {
+        "version": CHECKPOINT_VERSION,
+        "fingerprint": fp,
+        "fingerprint_sha256": _digest(fp),
+        "step": state.step,
+        "best_loss": state.best_loss,
+        "best_step": state.best_step,
+        "skipped": state.skipped,
+        "history": state.history,
+        "wall_s": state.wall_s,
+    }
+    arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=str).encode(), np.uint8)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> TuneState:
+    """Read a checkpoint written for the same problem and settings (ConfigError otherwise)."""
+    try:
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["meta_json"]).decode())
+            leaves = [z[k] for k in sorted(k for k in z.files if k.startswith("leaf_"))]
+    except Exception as e:
+        raise ConfigError(
+            f"--resume: cannot read checkpoint '{path}' ({type(e).__name__}: {e}); delete it to "
+            "start over"
+        ) from None
+    if meta.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"--resume: '{path}' has checkpoint version {meta.get('version')!r}")
+    if meta.get("fingerprint_sha256") != _digest(fp):
+        theirs = meta.get("fingerprint", {})
+        diff = _first_difference(theirs, fp)
+        raise ConfigError(
+            f"--resume: checkpoint '{path}' was written for another robot or setting "
+            f"({diff}); resume with the same options, or use a new --out"
+        )
+    treedef = jax.tree.structure((template.theta, template.opt_state, template.best_theta))
+    if len(leaves) != treedef.num_leaves:
+        raise ConfigError(f"--resume: checkpoint '{path}' does not match this parameterization")
+    theta, opt_state, best = jax.tree.unflatten(treedef, leaves)
+    opt_state = jax.tree.map(jnp.asarray, opt_state)
+    return TuneState(
+        theta=jax.tree.map(jnp.asarray, theta),
+        opt_state=opt_state,
+        step=int(meta["step"]),
+        best_theta=jax.tree.map(jnp.asarray, best),
+        best_loss=float(meta["best_loss"]),
+        best_step=int(meta["best_step"]),
+        skipped=int(meta["skipped"]),
+        history=list(meta["history"]),
+        wall_s=float(meta["wall_s"]),
+    )
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b or _digest(a[k]) != _digest(b[k]):
+                return _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+    return f"{where}: checkpoint has {_short(a)}, this run {_short(b)}"
+
+
+def _short(x: Any) -> str:
+    s = json.dumps(x, default=str)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+# -- the loop ------------------------------------------------------------------------------
+
+
+class Tuner:
+    """Programs and state of one tuning run (see the module docstring)."""
+
+    def __init__(self, problem: Problem, settings: TuneSettings, program_dir="auto"):
+        self.problem = problem
+        self.settings = settings
+        self.opt = optimizer(settings)
+        self.program_dir = cache.program_dir() if program_dir == "auto" else program_dir
+        devices = jax.devices()
+        self.ndev = len(devices)
+        if settings.batch % self.ndev:
+            raise ConfigError(
+                f"batch: {settings.batch} episodes do not split over {self.ndev} devices; "
+                f"use a multiple of {self.ndev}"
+            )
+        self.sharding = (
+            NamedSharding(
+                jax.sharding.Mesh(np.asarray(devices), ("episodes",)), PartitionSpec("episodes")
+            )
+            if self.ndev > 1
+            else None
+        )
+        p = problem
+        parts = dict(p.key_parts(), mode=settings.mode)
+        self.grad_program = CachedProgram(
+            compiled_value_and_grad(p, settings.mode),
+            f"grad-{p.robot.name}",
+            parts,
+            self.program_dir,
+        )
+        self.sample = engine.sample_program(p.robot, p.spec, self.program_dir)
+        self._update = jax.jit(self._update_fn)
+        self._to_gains = jax.jit(p.param.to_gains)
+        self.train_key = jax.random.key(settings.seed)
+        self.heldout_key = jax.random.key(settings.heldout_seed)
+
+    def _update_fn(self, theta, opt_state, grad):
+        updates, new_state = self.opt.update(grad, opt_state, theta)
+        return adam_lib.apply_updates(theta, updates), new_state
+
+    def gains(self, theta):
+        return self._to_gains(theta)
+
+    def minibatch(self, step: int):
+        eps = self.sample(jax.random.fold_in(self.train_key, step), jnp.arange(self.settings.batch))
+        if self.sharding is not None:
+            eps = jax.device_put(eps, self.sharding)
+        return eps
+
+    def gradient(self, theta, step: int):
+        valid = jnp.ones(self.settings.batch, bool)
+        return self.grad_program(theta, self.minibatch(step), valid)
+
+    def evaluate(self, theta) -> tuple[float, Any]:
+        """Held-out loss and the simulation result of θ on the fixed held-out set."""
+        p = self.problem
+        res = engine.simulate(
+            p.robot,
+            self.gains(theta),
+            p.spec,
+            self.heldout_key,
+            self.settings.heldout,
+            config=p.config,
+            chunk_size=self.settings.heldout,
+            decimate=p.decimate,
+            program_dir=self.program_dir,
+        )
+        loss, _ = heldout_loss(p, res.metrics)
+        return loss, res
+
+    def initial_state(self, theta0) -> TuneState:
+        theta0 = jax.tree.map(jnp.asarray, theta0)
+        return TuneState(
+            theta=theta0,
+            opt_state=self.opt.init(theta0),
+            step=0,
+            best_theta=theta0,
+            best_loss=math.inf,
+            best_step=-1,
+            skipped=0,
+            history=[],
+            wall_s=0.0,
+        )
+
+    def run(
+        self,
+        state: TuneState,
+        checkpoint: Path | None = None,
+        on_step: Callable[[TuneState, dict], None] | None = None,
+    ) -> TuneState:
+        """Run from ``state`` to ``settings.steps``; returns the final state (best θ inside)."""
+        s = self.settings
+        fp = fingerprint(self.problem, s)
+        t_start = time.perf_counter() - state.wall_s
+        if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
+            loss, _ = self.evaluate(state.theta)
+            state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
+            state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, state, fp)
+        try:
+            while state.step < s.steps:
+                k = state.step
+                out = self.gradient(state.theta, k)
+                loss = float(out.loss)
+                finite = bool(
+                    np.isfinite(loss)
+                    and all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(out.grad))
+                )
+                theta, opt_state, skipped = state.theta, state.opt_state, state.skipped
+                if finite:
+                    theta, opt_state = self._update(theta, opt_state, out.grad)
+                else:
+                    skipped += 1
+                wall = time.perf_counter() - t_start
+                entry = {
+                    "step": k + 1,
+                    "loss": loss if np.isfinite(loss) else None,
+                    "nonfinite_episodes": int(out.nonfinite_episodes),
+                    "wall_s": wall,
+                    "skipped": skipped,
+                }
+                state = state._replace(
+                    theta=theta, opt_state=opt_state, step=k + 1, skipped=skipped, wall_s=wall
+                )
+                if (k + 1) % s.eval_every == 0 or k + 1 == s.steps:
+                    h_loss, _ = self.evaluate(theta)
+                    entry["heldout_loss"] = h_loss
+                    if h_loss < state.best_loss:
+                        state = state._replace(best_loss=h_loss, best_step=k + 1, best_theta=theta)
+                    state.history.append(entry)
+                    if checkpoint is not None:
+                        save_checkpoint(checkpoint, state, fp)
+                else:
+                    state.history.append(entry)
+                if on_step is not None:
+                    on_step(state, entry)
+        except KeyboardInterrupt:
+            if checkpoint is None:
+                raise
+            save_checkpoint(checkpoint, state, fp)
+            raise TuneInterrupted(
+                f"interrupted after step {state.step} of {s.steps}; checkpoint written to "
+                f"'{checkpoint}'",
+                checkpoint,
+                state.step,
+            ) from None
+        return state
