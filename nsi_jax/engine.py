@@ -285,7 +285,7 @@ def episode_fn(
             return (d, cs, buf, tau_m, acc, bad | now_bad, bad_step), env
 
         def window(carry, j):
-            steps = j * decimate + jnp.arange(decimate)
+            steps = j * decimate + jnp.arange(decimate, dtype=jnp.int32)
             carry, env = jax.lax.scan(control_step, carry, steps)
             return carry, jnp.max(env, axis=0)
 
@@ -302,7 +302,7 @@ def episode_fn(
             jnp.zeros((), bool),
             jnp.full((), -1, jnp.int32),
         )
-        carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer))
+        carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer, dtype=jnp.int32))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
         out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)
         return EpisodeOutput(metrics=out, envelope=env)
