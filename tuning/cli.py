@@ -284,6 +284,7 @@ def _bar(total: int, initial: int, enabled: bool):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
     return base.main(argv, extend=add_tune)
 
 
