@@ -555,7 +555,9 @@ class BlackBox:
         return self.sample(jax.random.fold_in(self.key, step), jnp.arange(self.ctx.settings.batch))
 
     def theta(self, x):
-        return self.param.unflatten(self.jnp.asarray(x, self.dtype), self.ctx.theta0)
+        # committed to the device like θ₀ (see main): one compiled variant per program
+        vec = self.jax.device_put(self.jnp.asarray(x, self.dtype), self.jax.devices()[0])
+        return self.param.unflatten(vec, self.ctx.theta0)
 
     def loss(self, x, episodes) -> float:
         t0 = time.perf_counter()
@@ -816,7 +818,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for kind in args.kinds:
         param = Parameterization.for_robot(robot, kind=kind)
         problem = obj.make_problem(robot, param, spec)
-        theta0 = jax.tree.map(jax.numpy.asarray, param.init_theta(nsi_jax.Gains.default(robot)))
+        # θ₀ committed to the device: a jitted update returns committed arrays, and a program
+        # called first with uncommitted and then with committed inputs is compiled twice (the
+        # sharding is part of the lowered program, hence of the XLA cache key)
+        theta0 = jax.device_put(param.init_theta(nsi_jax.Gains.default(robot)), jax.devices()[0])
         evaluator = Tuner(problem, settings, program_dir=program_dir)
         t0 = time.perf_counter()
         start_loss, _ = evaluator.evaluate(theta0)  # compiles the held-out program (untimed)
