@@ -19,7 +19,8 @@ def test_readme_python_examples_run():
         with contextlib.redirect_stdout(out):
             exec(compile(block, "README.md", "exec"), {})
         assert out.getvalue().strip(), "the example prints nothing"
-        assert "(7, 7) (6, 7)" in out.getvalue()
+        if "nsi_jax.terms(" in block:
+            assert "(7, 7) (6, 7)" in out.getvalue()
 
 
 def test_ci_runs_readme_test_command():

@@ -38,7 +38,7 @@ def add_tune(sub) -> None:
     s.add_argument("--objective", default=None, help="objective weights YAML (defaults)")
     s.add_argument("--gains", default=None, help="start from these canonical gains (defaults)")
     s.add_argument("--steps", type=int, default=40, help="Adam steps (40)")
-    s.add_argument("--batch", type=int, default=32, help="episodes per minibatch (32)")
+    s.add_argument("--batch", type=int, default=16, help="episodes per minibatch (16)")
     s.add_argument("--heldout", type=int, default=64, help="held-out episodes (64)")
     s.add_argument("--eval-every", type=int, default=10, help="steps between evaluations (10)")
     s.add_argument("--lr", type=float, default=0.15, help="peak learning rate in θ units (0.15)")
@@ -285,6 +285,7 @@ def _bar(total: int, initial: int, enabled: bool):
 
 def main(argv: Sequence[str] | None = None) -> int:
     base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
+    base.BENCHMARKS.setdefault("grad", "tuning.bench_grad")
     return base.main(argv, extend=add_tune)
 
 

@@ -56,7 +56,7 @@ class TuneSettings:
     uses ``seed + 1_000_003``); mode: "reverse" | "forward"."""
 
     steps: int = 40
-    batch: int = 32
+    batch: int = 16
     heldout: int = 64
     eval_every: int = 10
     learning_rate: float = 0.15

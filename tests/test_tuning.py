@@ -1,0 +1,359 @@
+"""Gradient tuning: the gradient against central differences, a diverging episode, the interior
+optimum of the default scenario, the tuner (loss goes down, resume is bit-exact) and the
+``nsi-jax tune`` command (outputs, bad input, SIGINT / SIGKILL and resume).
+
+Everything shares ONE small problem (4 episodes × 100 steps), so the reverse-mode gradient
+program is compiled once per session (and through the serialized-program cache, once per
+machine: the subprocess tests load it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+from conftest import ROOT
+
+import nsi_jax
+from nsi_jax import cache, engine
+from nsi_jax.episodes import EpisodeSpec
+from tuning import objective as ob
+from tuning.params import Parameterization
+from tuning.tuner import (
+    CHECKPOINT,
+    TuneInterrupted,
+    Tuner,
+    TuneSettings,
+    fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+# The default scenario (delay, noise, rate limit, payload) on a short horizon, with the push
+# early so that 100 steps see it.
+SPEC = ob.DEFAULT_SPEC.replace(
+    timing=dataclasses.replace(ob.DEFAULT_SPEC.timing, duration_s=0.1),
+    pushes=dataclasses.replace(
+        ob.DEFAULT_SPEC.pushes, force_N=(20.0, 60.0), onset_s=(0.0, 0.03), duration_s=(0.02, 0.05)
+    ),
+)
+B = 4
+SETTINGS = TuneSettings(steps=4, batch=B, heldout=4, eval_every=2, learning_rate=0.3)
+CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _caches():
+    """Serialized programs and XLA executables shared with the subprocess tests."""
+    cache.enable(CACHE_ROOT)
+    yield
+    cache.disable()
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT))
+
+
+@pytest.fixture(scope="module")
+def problem(panda):
+    return ob.make_problem(panda, Parameterization.for_robot(panda), SPEC)
+
+
+@pytest.fixture(scope="module")
+def tuner(problem):
+    return Tuner(problem, SETTINGS)
+
+
+@pytest.fixture(scope="module")
+def theta0(problem, panda):
+    return jax.tree.map(jnp.asarray, problem.param.init_theta(nsi_jax.Gains.default(panda)))
+
+
+@pytest.fixture(scope="module")
+def batch(tuner):
+    return tuner.minibatch(0)
+
+
+@pytest.fixture(scope="module")
+def grad_at_start(tuner, theta0, batch):
+    return tuner.grad_program(theta0, batch, jnp.ones(B, bool))
+
+
+def _flat(tree) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree.leaves(tree)])
+
+
+def test_gradient_matches_central_differences(problem, theta0, batch, grad_at_start):
+    """Directional derivatives of the float32 minibatch loss vs central differences of the
+    forward program: along the gradient itself (relative error <= 1e-2, the issue's float32
+    target; measured 1.1e-3) and along two random directions and the two largest coordinates
+    (error <= 1e-2 of |grad|; measured <= 3.2e-3). h = 0.05 in θ units: float32 rounding in the
+    100-step rollouts makes the loss noisy at ~1e-6 relative, which swamps smaller steps
+    (h = 3e-3 gave 70 % errors on a direction with a small derivative). In float64 the same
+    check agrees to ~1e-9 at h = 1e-4 (measured once; too slow to compile for the suite)."""
+    loss = jax.jit(ob.loss_fn(problem))
+    valid = jnp.ones(B, bool)
+    assert np.isfinite(float(grad_at_start.loss)) and int(grad_at_start.nonfinite_episodes) == 0
+    l0, _ = loss(theta0, batch, valid)
+    np.testing.assert_allclose(float(l0), float(grad_at_start.loss), rtol=1e-5)
+    flat_g = _flat(grad_at_start.grad)
+    norm = np.linalg.norm(flat_g)
+    assert norm > 0
+    leaves, treedef = jax.tree.flatten(theta0)
+    sizes = [x.size for x in leaves]
+    rng = np.random.default_rng(0)
+    directions = [flat_g / norm, rng.normal(size=flat_g.size), rng.normal(size=flat_g.size)]
+    for i in np.argsort(-np.abs(flat_g))[:2]:
+        directions.append(np.eye(flat_g.size)[i])
+    h = 0.05
+    for k, v in enumerate(directions):
+        v = v / np.linalg.norm(v)
+        parts = np.split(v, np.cumsum(sizes)[:-1])
+        dv = jax.tree.unflatten(
+            treedef, [p.reshape(x.shape) for p, x in zip(parts, leaves, strict=True)]
+        )
+        plus = jax.tree.map(lambda t, d: t + h * d.astype(t.dtype), theta0, dv)
+        minus = jax.tree.map(lambda t, d: t - h * d.astype(t.dtype), theta0, dv)
+        fd = (float(loss(plus, batch, valid)[0]) - float(loss(minus, batch, valid)[0])) / (2 * h)
+        ad = float(flat_g @ v)
+        print(f"directional derivative {k}: autodiff {ad:.6g}, central difference {fd:.6g}")
+        if k == 0:
+            assert abs(ad - fd) <= 1e-2 * abs(fd), (ad, fd)
+        assert abs(ad - fd) <= 1e-2 * norm, (k, ad, fd)
+
+
+def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_at_start):
+    """One episode with a non-finite push (the plant goes NaN) and one with a push that throws
+    the arm beyond the divergence threshold: the minibatch loss and gradient stay finite, the
+    NaN episode is counted and left out of the gradient, the diverged one is penalized."""
+    force = np.array(batch.push_force_world)
+    force[0] = np.inf
+    force[1] = 5e3 * np.sign(force[1] + 1e-9)
+    bad = batch._replace(push_force_world=jnp.asarray(force))
+    out = tuner.grad_program(theta0, bad, jnp.ones(B, bool))
+    assert np.isfinite(float(out.loss))
+    assert np.all(np.isfinite(_flat(out.grad)))
+    assert int(out.nonfinite_episodes) >= 1
+    terms = out.terms
+    assert float(terms.divergence[1]) > 0 and float(terms.loss[1]) > float(terms.loss[2])
+    assert float(out.loss) > float(grad_at_start.loss)
+
+
+def test_default_scenario_has_an_interior_optimum(panda):
+    """Held-out loss over a stiffness scale (task and null stiffness × s, ξ = 1) on the default
+    scenario is U-shaped: stiffer is not always better (the effort term from velocity noise
+    through the damping, and delay, grow with stiffness). Measured (64 episodes): s = 1: 540,
+    s = 8: 35, s = 15: 43. Here 16 episodes; the minimum must be strictly inside."""
+    problem = ob.make_problem(panda, Parameterization.for_robot(panda), ob.DEFAULT_SPEC)
+    losses = {}
+    for s in (1.0, 4.0, 8.0, 15.0):
+        g = nsi_jax.Gains.diagonal(7, translational=200 * s, rotational=10 * s, nullspace=10 * s)
+        res = engine.simulate(panda, g, ob.DEFAULT_SPEC, jax.random.key(5), 16, chunk_size=16)
+        losses[s] = ob.heldout_loss(problem, res.metrics)[0]
+    print("held-out loss by stiffness scale:", losses)
+    best = min(losses, key=losses.get)
+    assert best not in (1.0, 15.0), losses
+    assert losses[15.0] > 1.1 * losses[best] and losses[1.0] > 2.0 * losses[best]
+
+
+def test_tuner_lowers_the_loss_and_resumes_bit_exactly(tuner, theta0, tmp_path):
+    """Uninterrupted vs interrupted (Ctrl-C after step 3, a non-evaluation step) and resumed,
+    and vs resumed from the step-2 checkpoint (as after SIGKILL between checkpoints): the
+    same best θ and the same final θ, bit for bit."""
+    full = tuner.run(tuner.initial_state(theta0))
+    assert full.step == SETTINGS.steps and full.skipped == 0
+    held = [h["heldout_loss"] for h in full.history if "heldout_loss" in h]
+    assert held[0] == full.history[0]["heldout_loss"] and full.best_loss <= held[0]
+    assert full.best_loss < held[0], held  # 4 steps at lr 0.3 already help
+
+    ckpt = tmp_path / CHECKPOINT
+    at_step2 = tmp_path / "at_step2.npz"
+
+    def stop_at_3(state, entry):
+        if entry["step"] == 2:
+            at_step2.write_bytes(ckpt.read_bytes())
+        if entry["step"] == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(TuneInterrupted, match="after step 3"):
+        tuner.run(tuner.initial_state(theta0), checkpoint=ckpt, on_step=stop_at_3)
+    fp = fingerprint(tuner.problem, SETTINGS)
+    template = tuner.initial_state(theta0)
+    for path in (ckpt, at_step2):
+        resumed = tuner.run(load_checkpoint(path, template, fp))
+        for a, b in ((full.theta, resumed.theta), (full.best_theta, resumed.best_theta)):
+            assert all(
+                np.array_equal(np.asarray(x), np.asarray(y))
+                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+            )
+        assert resumed.best_step == full.best_step and resumed.best_loss == full.best_loss
+
+
+def test_checkpoint_of_another_setting_is_refused(tuner, theta0, tmp_path):
+    state = tuner.initial_state(theta0)
+    path = save_checkpoint(tmp_path / CHECKPOINT, state, fingerprint(tuner.problem, SETTINGS))
+    other = dataclasses.replace(SETTINGS, batch=8)
+    with pytest.raises(nsi_jax.ConfigError, match="another robot or setting.*settings.batch"):
+        load_checkpoint(path, state, fingerprint(tuner.problem, other))
+    path.write_bytes(b"garbage")
+    with pytest.raises(nsi_jax.ConfigError, match="cannot read checkpoint"):
+        load_checkpoint(path, state, fingerprint(tuner.problem, SETTINGS))
+
+
+# -- the command ---------------------------------------------------------------------------
+
+TUNE = [
+    "tune",
+    "--steps",
+    "6",
+    "--batch",
+    str(B),
+    "--heldout",
+    "4",
+    "--eval-every",
+    "2",
+    "--lr",
+    "0.3",
+    "--no-progress",
+]
+
+
+def _spec_file(tmp_path: Path) -> str:
+    p = tmp_path / "spec.yaml"
+    p.write_text(yaml.safe_dump(SPEC.to_dict()))
+    return str(p)
+
+
+def _cmd(args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "tuning.cli", *args]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)
+    return env
+
+
+def _run(args, timeout=900) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        _cmd(args), env=_env(), capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
+    """Start a tune, send ``sig`` once its checkpoint records >= min_step steps."""
+    out = Path(args[args.index("--out") + 1])
+    p = subprocess.Popen(
+        _cmd(args), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT
+    )
+    t0 = time.time()
+    try:
+        while p.poll() is None and time.time() - t0 < timeout:
+            ck = out / CHECKPOINT
+            if ck.exists():
+                try:
+                    with np.load(ck) as z:
+                        step = json.loads(bytes(z["meta_json"]).decode())["step"]
+                except Exception:
+                    step = -1
+                if step >= min_step:
+                    p.send_signal(sig)
+                    break
+            time.sleep(0.05)
+        p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode
+
+
+def test_tune_command_outputs_and_resume_byte_identical(tmp_path):
+    """The whole command at a small size; then SIGINT (exit 130, checkpoint) and SIGKILL
+    (between checkpoints) runs resumed with --resume write the same gains.yaml, byte for
+    byte."""
+    spec = _spec_file(tmp_path)
+    a = tmp_path / "a"
+    p = _run([*TUNE, "--spec", spec, "--out", str(a)])
+    assert p.returncode == 0, p.stderr[-3000:]
+    for name in ("gains.yaml", "metrics.json", "loss.png", "before_after.png", CHECKPOINT):
+        assert (a / name).is_file(), name
+    doc = json.loads((a / "metrics.json").read_text())
+    before, after = doc["heldout"]["before"], doc["heldout"]["after"]
+    assert after["loss"] <= before["loss"]
+    for key in ("rms_pos_mm", "peak_pos_mm", "rms_rot_deg", "peak_rot_deg", "diverged"):
+        assert key in before and key in after
+    gains = yaml.safe_load((a / "gains.yaml").read_text())
+    assert gains["meta"]["heldout"]["after"]["loss"] == after["loss"]
+    assert gains["meta"]["settings"]["steps"] == 6
+    assert "held-out loss" in p.stdout
+
+    # SIGINT once the step-0 checkpoint exists (mid-run: before or during step 1); SIGKILL
+    # once the step-2 checkpoint exists (between the checkpoints of steps 2 and 4)
+    for sig, min_step, code in ((signal.SIGINT, 0, 130), (signal.SIGKILL, 2, -signal.SIGKILL)):
+        out = tmp_path / f"run_{sig.name}"
+        args = [*TUNE, "--spec", spec, "--out", str(out)]
+        rc = _kill_after_checkpoint(args, sig, min_step)
+        assert rc == code, (sig.name, rc)
+        assert not (out / "gains.yaml").exists()
+        p = _run([*args, "--resume"])
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert (out / "gains.yaml").read_bytes() == (a / "gains.yaml").read_bytes(), sig.name
+
+
+@pytest.mark.parametrize(
+    "extra, field",
+    [
+        (["--steps", "-1"], "--steps"),
+        (["--batch", "0"], "--batch"),
+        (["--freeze", "task_stiffness,task_damping,null_stiffness,null_damping"], "--freeze"),
+        (["--freeze", "elbow"], "--freeze"),
+        (["--risk", "cvar:2"], "--risk"),
+        (["--param", "cholesky"], "--param"),
+        (["--resume"], "--resume"),
+        (["--spec", "/nonexistent/spec.yaml"], "--spec"),
+        (["--robot", "no_such_robot"], "--robot"),
+    ],
+)
+def test_tune_bad_input_one_line_and_nothing_written(tmp_path, capsys, extra, field):
+    from tuning.cli import main
+
+    out = tmp_path / "out"
+    code = main(["tune", "--out", str(out), "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and field in err, err
+    assert not out.exists()
+
+
+def test_tune_refuses_a_non_empty_out(tmp_path, capsys):
+    from tuning.cli import main
+
+    (tmp_path / "keep.txt").write_text("mine")
+    code = main(["tune", "--out", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "not empty" in err
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_tune_spec_file_with_bad_key(tmp_path, capsys):
+    from tuning.cli import main
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("timing: {duration_s: 0.1}\nbogus: 1\n")
+    code = main(["tune", "--out", str(tmp_path / "o"), "--spec", str(spec), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--spec" in err and "bogus" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_episode_spec_roundtrip_for_the_spec_file():
+    assert EpisodeSpec.from_dict(SPEC.to_dict()) == SPEC
