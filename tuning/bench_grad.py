@@ -56,7 +56,9 @@ CHILD = textwrap.dedent(
         def best(f, k=3):
             ts = []
             for _ in range(k):
-                a = time.perf_counter(); jax.block_until_ready(f()); ts.append(time.perf_counter() - a)
+                a = time.perf_counter()
+                jax.block_until_ready(f())
+                ts.append(time.perf_counter() - a)
             return min(ts)
         res["forward_s"] = best(lambda: fwd(theta, eps, valid))
         res["gradient_s"] = best(lambda: tuner.grad_program(theta, eps, valid))
