@@ -768,8 +768,8 @@ def figure(traces: Sequence[Trace], kinds: Sequence[str]):
             ax.set_ylabel(f"held-out loss ({kind})")
             ax.grid(True, which="both", alpha=0.3)
         ax_e.set_xscale("log")
-        ax_t.set_xlabel("wall time, compile included, held-out evaluation excluded [s]")
-        ax_e.set_xlabel("episodes simulated (a gradient episode costs more)")
+        ax_t.set_xlabel("wall time, compile incl., held-out eval. excl. [s]")
+        ax_e.set_xlabel("episodes simulated (0 drawn at 1)")
         ax_t.legend(fontsize=8)
     return fig
 
