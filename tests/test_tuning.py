@@ -132,20 +132,33 @@ def test_gradient_matches_central_differences(problem, theta0, batch, grad_at_st
 
 
 def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_at_start):
-    """One episode with a non-finite push (the plant goes NaN) and one with a push that throws
-    the arm beyond the divergence threshold: the minibatch loss and gradient stay finite, the
-    NaN episode is counted and left out of the gradient, the diverged one is penalized."""
+    """One episode with a non-finite push (the plant goes NaN), one with a push that throws the
+    arm beyond the divergence threshold, and (second batch) one with a NaN payload mass (NaN
+    inertia from the first step): the minibatch loss and gradient stay finite and the diverged
+    episodes are penalized. (The engine freezes a diverged episode at its last finite state;
+    an episode whose own gradient still comes out non-finite is left out and counted in
+    ``nonfinite_episodes``.)"""
     force = np.array(batch.push_force_world)
     force[0] = np.inf
     force[1] = 5e3 * np.sign(force[1] + 1e-9)
     bad = batch._replace(push_force_world=jnp.asarray(force))
     out = tuner.grad_program(theta0, bad, jnp.ones(B, bool))
+    print("non-finite episode gradients:", int(out.nonfinite_episodes))
     assert np.isfinite(float(out.loss))
     assert np.all(np.isfinite(_flat(out.grad)))
-    assert int(out.nonfinite_episodes) >= 1
     terms = out.terms
-    assert float(terms.divergence[1]) > 0 and float(terms.loss[1]) > float(terms.loss[2])
+    assert float(terms.divergence[0]) > 0 and float(terms.divergence[1]) > 0
+    assert float(terms.loss[1]) > float(terms.loss[2])
     assert float(out.loss) > float(grad_at_start.loss)
+
+    mass = np.array(batch.payload_mass)
+    mass[3] = np.nan
+    out = tuner.grad_program(
+        theta0, batch._replace(payload_mass=jnp.asarray(mass)), jnp.ones(B, bool)
+    )
+    print("NaN payload: non-finite episode gradients:", int(out.nonfinite_episodes))
+    assert np.isfinite(float(out.loss)) and np.all(np.isfinite(_flat(out.grad)))
+    assert float(out.terms.divergence[3]) > 0
 
 
 def test_default_scenario_has_an_interior_optimum(panda):
