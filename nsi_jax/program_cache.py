@@ -46,8 +46,13 @@ class ProgramCacheWarning(UserWarning):
     """A cache entry could not be used (corrupt, unreadable, unwritable); it is rebuilt."""
 
 
-@functools.lru_cache(maxsize=1)
 def source_digest() -> str:
+    """sha256 of nsi_jax's traced source files, as they were when this module was imported
+    (an edit made while a process runs cannot give its old code a new key)."""
+    return _SOURCE_DIGEST
+
+
+def _source_digest_now() -> str:
     """sha256 of nsi_jax's Python source files (names and contents), except those that no
     traced program runs (the command line, reports, benchmarks)."""
     h = hashlib.sha256()
@@ -58,6 +63,9 @@ def source_digest() -> str:
         h.update(str(p.relative_to(pkg)).encode())
         h.update(p.read_bytes())
     return h.hexdigest()
+
+
+_SOURCE_DIGEST = _source_digest_now()
 
 
 def _version(dist: str) -> str:

@@ -41,7 +41,7 @@ def add_tune(sub) -> None:
     s.add_argument("--batch", type=int, default=16, help="episodes per minibatch (16)")
     s.add_argument("--heldout", type=int, default=64, help="held-out episodes (64)")
     s.add_argument("--eval-every", type=int, default=10, help="steps between evaluations (10)")
-    s.add_argument("--lr", type=float, default=0.15, help="peak learning rate in θ units (0.15)")
+    s.add_argument("--lr", type=float, default=0.5, help="peak learning rate in θ units (0.5)")
     s.add_argument("--duration", type=float, default=None, help="episode length [s] (spec's)")
     s.add_argument("--seed", type=int, default=0, help="minibatch seed (0; held-out: +1000003)")
     s.add_argument("--param", default="diagonal", help="diagonal | full")

@@ -59,7 +59,7 @@ class TuneSettings:
     batch: int = 16
     heldout: int = 64
     eval_every: int = 10
-    learning_rate: float = 0.15
+    learning_rate: float = 0.5
     clip_global_norm: float | None = 10.0
     seed: int = 0
     mode: str = "reverse"
@@ -170,13 +170,14 @@ def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> Tune
     treedef = jax.tree.structure((template.theta, template.opt_state, template.best_theta))
     if len(leaves) != treedef.num_leaves:
         raise ConfigError(f"--resume: checkpoint '{path}' does not match this parameterization")
-    theta, opt_state, best = jax.tree.unflatten(treedef, leaves)
-    opt_state = jax.tree.map(jnp.asarray, opt_state)
+    theta, opt_state, best = jax.device_put(
+        jax.tree.unflatten(treedef, leaves), jax.devices()[0]
+    )
     return TuneState(
-        theta=jax.tree.map(jnp.asarray, theta),
+        theta=theta,
         opt_state=opt_state,
         step=int(meta["step"]),
-        best_theta=jax.tree.map(jnp.asarray, best),
+        best_theta=best,
         best_loss=float(meta["best_loss"]),
         best_step=int(meta["best_step"]),
         skipped=int(meta["skipped"]),
@@ -272,7 +273,9 @@ class Tuner:
         return loss, res
 
     def initial_state(self, theta0) -> TuneState:
-        theta0 = jax.tree.map(jnp.asarray, theta0)
+        # committed to the device, like what the jitted update returns: the gradient program is
+        # then called with the same argument placement at every step (one compile, not two)
+        theta0 = jax.device_put(jax.tree.map(jnp.asarray, theta0), jax.devices()[0])
         return TuneState(
             theta=theta0,
             opt_state=self.opt.init(theta0),
