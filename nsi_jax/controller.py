@@ -163,6 +163,16 @@ def projector(t: Terms, config: ControllerConfig) -> jax.Array:
     return nullspace.projector_dynamic(Z, t.M, config.projector_eps)
 
 
+def project_null(t: Terms, config: ControllerConfig, tau0: jax.Array) -> jax.Array:
+    """(n,) ``P τ₀`` with P of :func:`projector`, without forming the (n, n) matrix."""
+    if config.projector == "none":
+        return tau0
+    Z = nullspace.basis(t.J, config.basis)
+    if config.projector == "kinematic":
+        return nullspace.project_kinematic(Z, tau0, config.projector_eps)
+    return nullspace.project_dynamic(Z, t.M, tau0, config.projector_eps)
+
+
 def damping_matrices(
     t: Terms, gains: Gains, config: ControllerConfig
 ) -> tuple[jax.Array, jax.Array]:
@@ -252,11 +262,12 @@ def law(
     """
     x_err = task_error(t, target, config)
     D_task, D_null = held_damping_matrices(t, gains, config, state, step)
-    F = -gains.K_task @ x_err - D_task @ (t.xdot_world_ee - target.xdot_world_ee)
+    # matrix-vector products written out (la.matvec): fused, no per-call kernel under vmap
+    F = -la.matvec(gains.K_task, x_err) - la.matvec(D_task, t.xdot_world_ee - target.xdot_world_ee)
     if config.feedforward:
         F = F + feedforward_force(t, target, config, C_times)
-    tau0 = -gains.K_null @ (t.q - target.q_null) - D_null @ t.qdot
-    tau_cmd = t.J.T @ F + projector(t, config) @ tau0
+    tau0 = -la.matvec(gains.K_null, t.q - target.q_null) - la.matvec(D_null, t.qdot)
+    tau_cmd = la.matvec(t.J.T, F) + project_null(t, config, tau0)
     if config.torque_rate_limit_Nm_per_s is not None:
         if state is None:
             raise ConfigError(

@@ -159,8 +159,8 @@ def _null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
     m, n = J.shape
     if n - m == 1:
         z = nullspace.basis_cofactor(J)[0]
-        zz = jnp.sum(z * z)
-        return z * (jnp.dot(z, dq) / jnp.where(zz > 0, zz, 1.0))
+        zz = la.dot(z, z)
+        return z * (la.dot(z, dq) / jnp.where(zz > 0, zz, 1.0))
     JJt = la.matmul(J, J.T) + 1e-9 * jnp.eye(m, dtype=J.dtype)
     return dq - J.T @ la.spd_solve(JJt, J @ dq)
 
@@ -214,8 +214,12 @@ def episode_fn(
             d, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
             d = physics.prepare(m, d)
-            # the controller compensates the nominal gravity (the payload is unknown to it)
-            g_nominal = gravity_torque(robot, nominal, d, body_ipos=nominal.body_ipos)
+            # the controller compensates the nominal gravity (the payload is unknown to it);
+            # static: without a payload (mass range [0, 0], sampled as exactly 0) the plant's
+            # body COMs in ``d`` are the nominal ones, so d.xipos serves
+            payload_on = any(v != 0 for v in spec.randomization.payload_mass_kg)
+            ipos = nominal.body_ipos if payload_on else None
+            g_nominal = gravity_torque(robot, nominal, d, body_ipos=ipos)
             t = terms(robot, d, model=m, with_jdot=cfg.feedforward, g=g_nominal)
             tm = _measured_terms(t, ep, spec, step)
             target = target_at(spec, pose0, ep, step)
@@ -250,7 +254,9 @@ def episode_fn(
                 & jnp.all(jnp.isfinite(d_new.qvel))
                 & jnp.all(jnp.isfinite(tau_applied))
             )
-            now_bad = valid & (~finite | (jnp.linalg.norm(e_p) > spec.diverge_error_m))
+            # |e_p|, |e_R| in the form metrics.update uses (one computation after CSE)
+            ep_norm, er_norm = (jnp.sqrt(la.dot(x, x) + 1e-30) for x in (e_p, e_r))
+            now_bad = valid & (~finite | (ep_norm > spec.diverge_error_m))
             counted = valid & ~now_bad
             tau_m = jnp.where(counted, tau_applied, tau_prev)
             sat = jnp.any(jnp.abs(tau_m) >= limits * (1 - 1e-6))
@@ -281,7 +287,7 @@ def episode_fn(
                 time=jnp.where(keep, d.time, d_new.time),
             )
             cs = jax.tree.map(lambda old, new: jnp.where(keep, old, new), cs, cs_new)
-            env = jnp.where(counted, jnp.stack([jnp.linalg.norm(e_p), jnp.linalg.norm(e_r)]), 0.0)
+            env = jnp.where(counted, jnp.stack([ep_norm, er_norm]), 0.0)
             return (d, cs, buf, tau_m, acc, bad | now_bad, bad_step), env
 
         def window(carry, j):

@@ -25,12 +25,18 @@ def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     Under a large ``vmap``, XLA CPU runs a batched ``dot`` of 7×7 matrices as one small GEMM per
     batch element (about 1.6 µs each at batch 1024, measured); the same product as m fused
     multiply-adds over the batch costs about 0.05 µs. Use this for matrix-matrix products in
-    the controller's hot path (matrix-vector products are fine as ``@``).
+    the controller's hot path (matrix-vector products: :func:`matvec`).
+
+    The product is materialized (``lax.optimization_barrier``): otherwise XLA fuses the
+    multiply-adds into consumers that read each entry several times (the next product) and
+    recomputes the entry at every read — in the Newton–Schulz square root that made each
+    iteration's two products redo ``Z Y`` once per entry (k-fold work). Values and derivatives
+    are unchanged (the barrier is an identity).
     """
     out = a[:, 0, None] * b[None, 0, :]
     for j in range(1, a.shape[1]):
         out = out + a[:, j, None] * b[None, j, :]
-    return out
+    return jax.lax.optimization_barrier(out)
 
 
 def cholesky(A: jax.Array) -> jax.Array:
@@ -88,3 +94,34 @@ def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
 def spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """x with ``A x = b`` for SPD ``A`` (symmetrized first)."""
     return cho_solve(cholesky(0.5 * (A + A.T)), b)
+
+
+# Small reductions written out over the static length: under a large ``vmap``, XLA CPU lowers
+# a ``reduce`` or a matrix-vector ``dot`` over a handful of entries to its own fused kernel
+# with a fixed cost of several µs per call over the whole batch (measured at batch 1024: three
+# 7-entry reductions 17 µs per step, the same sums written out 5.5 µs); written out as adds
+# they fuse into the surrounding elementwise loop.
+
+
+def vsum(x: jax.Array) -> jax.Array:
+    """``sum(x)`` of a small vector x (k,), written out as k − 1 adds."""
+    s = x[0]
+    for i in range(1, x.shape[0]):
+        s = s + x[i]
+    return s
+
+
+def dot(x: jax.Array, y: jax.Array) -> jax.Array:
+    """``x · y`` of small vectors (k,), written out as k multiply-adds."""
+    s = x[0] * y[0]
+    for i in range(1, x.shape[0]):
+        s = s + x[i] * y[i]
+    return s
+
+
+def matvec(a: jax.Array, x: jax.Array) -> jax.Array:
+    """``a @ x`` for a small matrix a (m, k) and vector x (k,), as k column multiply-adds."""
+    out = a[:, 0] * x[0]
+    for j in range(1, a.shape[1]):
+        out = out + a[:, j] * x[j]
+    return out

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import linalg as la
+
 
 class Accumulator(NamedTuple):
     """Running per-episode sums and maxima (pytree). k = pushes, n = joints."""
@@ -81,10 +83,11 @@ def update(
     if torque_limits is None:
         sq_rate = excess = jnp.zeros((), e_pos.dtype)
     else:
-        sq_rate = jnp.sum((tau_rate / torque_limits) ** 2)
+        rate_rel = tau_rate / torque_limits
+        sq_rate = la.dot(rate_rel, rate_rel)
         over = jnp.abs(tau if tau_commanded is None else tau_commanded) / torque_limits - 0.9
-        excess = jnp.sum(jnp.maximum(over, 0.0) ** 2)
-    ep, er, en = (jnp.sqrt(jnp.sum(x * x) + 1e-30) for x in (e_pos, e_rot, e_null))
+        excess = la.vsum(jnp.maximum(over, 0.0) ** 2)
+    ep, er, en = (jnp.sqrt(la.dot(x, x) + 1e-30) for x in (e_pos, e_rot, e_null))
     in_window = (step >= window_start) & (step < window_end)
     e_at_onset = jnp.where(step == window_start, ep, acc.e_at_onset)
     exceed = valid & in_window & (jnp.abs(ep - e_at_onset) > band_m)

@@ -64,6 +64,8 @@ __all__ = [
     "basis_partitioned",
     "basis_partitioned_scaled",
     "dynamically_consistent_inverse",
+    "project_dynamic",
+    "project_kinematic",
     "projector_dynamic",
     "projector_khatib",
     "projector_kinematic",
@@ -489,6 +491,34 @@ def _damped_projector(Z: jax.Array, W: jax.Array, eps: float) -> jax.Array:
     G = la.matmul(Z, WZt)
     G = 0.5 * (G + G.T) + (eps * jnp.trace(W) / n) * jnp.eye(r, dtype=Z.dtype)
     return la.matmul(WZt, la.spd_solve(G, Z))
+
+
+def _damped_project(Z: jax.Array, W: jax.Array, v: jax.Array, eps: float) -> jax.Array:
+    """``W Zᵀ (Z W Zᵀ + ε·tr(W)/n·I)⁻¹ Z v`` (n,): :func:`_damped_projector` applied to the
+    vector v without forming the (n, n) matrix (O(n r) after ``W Zᵀ`` instead of O(n² r))."""
+    r, n = Z.shape
+    if r == 0:
+        return jnp.zeros((n,), Z.dtype)
+    WZt = la.matmul(W, Z.T)  # (n, r)
+    G = la.matmul(Z, WZt)
+    trace = la.vsum(jnp.diagonal(W))
+    G = 0.5 * (G + G.T) + (eps * trace / n) * jnp.eye(r, dtype=Z.dtype)
+    y = la.spd_solve(G, la.matvec(Z, v))  # (r,) = G⁻¹ Z v
+    return la.matvec(WZt, y)
+
+
+def project_kinematic(Z: jax.Array, v: jax.Array, eps: float = EPS_PROJECTOR) -> jax.Array:
+    """``P₁ v`` (n,) with P₁ of :func:`projector_kinematic`, without forming P₁."""
+    n = Z.shape[1]
+    return _damped_project(Z, jnp.eye(n, dtype=Z.dtype), v, eps)
+
+
+def project_dynamic(
+    Z: jax.Array, M: jax.Array, v: jax.Array, eps: float = EPS_PROJECTOR
+) -> jax.Array:
+    """``P₃ v`` (n,) with P₃ of :func:`projector_dynamic`, without forming P₃: for r = 1,
+    ``M zᵀ (z·v) / (z M zᵀ + ε tr(M)/n)``. What the controller uses (``τ_null = P₃ τ₀``)."""
+    return _damped_project(Z, M, v, eps)
 
 
 def projector_kinematic(Z: jax.Array, eps: float = EPS_PROJECTOR) -> jax.Array:
