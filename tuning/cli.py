@@ -286,6 +286,7 @@ def _bar(total: int, initial: int, enabled: bool):
 def main(argv: Sequence[str] | None = None) -> int:
     base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
     base.BENCHMARKS.setdefault("grad", "tuning.bench_grad")
+    base.BENCHMARKS.setdefault("sweep", "tuning.sweep")
     return base.main(argv, extend=add_tune)
 
 
