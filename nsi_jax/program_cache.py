@@ -205,10 +205,14 @@ class CachedProgram:
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
 
+        single = environment()["device_count"] == 1
+
         def run(call_args):
             leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
             if len(leaves) != len(in_impls):
                 raise ValueError(f"{self.name}: program called with a different input structure")
+            if single:  # committed or not, every input the same way: one compiled executable
+                leaves = jax.device_put(leaves, jax.devices()[0])
             outs = call(*leaves)
             outs = [_from_data(x, impl) for x, impl in zip(outs, out_impls, strict=True)]
             return jax.tree.unflatten(out_tree, outs)
