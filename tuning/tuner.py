@@ -15,8 +15,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,6 +28,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from nsi_jax import cache, engine
 from nsi_jax.errors import ConfigError, NsiJaxError
 from nsi_jax.program_cache import CachedProgram
+from nsi_jax.report import atomic_write
 
 from . import adam as adam_lib
 from .objective import Problem, compiled_value_and_grad, heldout_loss
@@ -133,18 +132,7 @@ def save_checkpoint(path: Path, state: TuneState, fp: dict[str, Any]) -> Path:
     }
     arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=str).encode(), np.uint8)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> TuneState:
