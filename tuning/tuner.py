@@ -158,9 +158,7 @@ def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> Tune
     treedef = jax.tree.structure((template.theta, template.opt_state, template.best_theta))
     if len(leaves) != treedef.num_leaves:
         raise ConfigError(f"--resume: checkpoint '{path}' does not match this parameterization")
-    theta, opt_state, best = jax.device_put(
-        jax.tree.unflatten(treedef, leaves), jax.devices()[0]
-    )
+    theta, opt_state, best = jax.device_put(jax.tree.unflatten(treedef, leaves), jax.devices()[0])
     return TuneState(
         theta=theta,
         opt_state=opt_state,
