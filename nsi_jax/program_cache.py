@@ -52,6 +52,19 @@ def source_digest() -> str:
     return _SOURCE_DIGEST
 
 
+def package_digest(pkg: Path, skip_names: tuple[str, ...] = (), skip_dirs=()) -> str:
+    """sha256 of a package folder's Python files (names and contents), minus the files named
+    in ``skip_names`` and the sub-folders in ``skip_dirs``."""
+    h = hashlib.sha256()
+    for p in sorted(Path(pkg).rglob("*.py")):
+        rel = p.relative_to(pkg)
+        if p.name in skip_names or any(part in skip_dirs for part in rel.parts):
+            continue
+        h.update(str(rel).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 def _source_digest_now() -> str:
     """sha256 of nsi_jax's Python source files (names and contents), except those that no
     traced program runs (the command line, reports, benchmarks)."""

@@ -148,6 +148,7 @@ class Problem:
         from nsi_jax.program_cache import robot_digest
 
         return {
+            "tuning_source": _TUNING_SOURCE,
             "robot": robot_digest(self.robot),
             "param": repr(self.param),
             "spec": self.spec.to_dict(),
@@ -156,6 +157,19 @@ class Problem:
             "risk": str(self.risk),
             "decimate": self.decimate,
         }
+
+
+def _tuning_source() -> str:
+    """Digest of the tuning code that the gradient program traces (fixed at import)."""
+    from pathlib import Path
+
+    from nsi_jax.program_cache import package_digest
+
+    untraced = ("cli.py", "report.py", "benchmark.py", "bench_grad.py", "sweep.py")
+    return package_digest(Path(__file__).resolve().parent, skip_names=untraced)
+
+
+_TUNING_SOURCE = _tuning_source()
 
 
 def _tree_all_finite(tree) -> jax.Array:
