@@ -109,6 +109,42 @@ def _load_robot(name: str):
     return _ROBOTS[name]
 
 
+def load_spec_arg(args: argparse.Namespace, robot, default):
+    """The episode spec of ``--spec`` (or ``default``) with ``--duration`` applied, its push
+    bodies checked on ``robot``; errors name the option."""
+    from nsi_jax.episodes import EpisodeSpec, push_body_ids
+    from nsi_jax.errors import ConfigError
+
+    spec = default
+    if args.spec is not None:
+        try:
+            spec = EpisodeSpec.from_yaml(args.spec)
+        except ConfigError as e:
+            raise ConfigError(f"--spec: {e}") from e
+    if args.duration is not None:
+        spec = spec.replace(timing=dataclasses.replace(spec.timing, duration_s=args.duration))
+    try:
+        push_body_ids(robot, spec)
+    except ConfigError as e:
+        where = f"{args.spec}: " if args.spec else ""
+        raise ConfigError(f"--spec: {where}{e}") from e
+    return spec
+
+
+def load_gains_arg(args: argparse.Namespace, robot):
+    """The canonical gains file of ``--gains``, or the default gains."""
+    import nsi_jax
+    from nsi_jax.errors import ConfigError
+    from nsi_jax.gains_io import load_gains
+
+    if args.gains is None:
+        return nsi_jax.Gains.default(robot)
+    try:
+        return load_gains(args.gains, robot)
+    except ConfigError as e:
+        raise ConfigError(f"--gains: {e}") from e
+
+
 def _check_out_dir(out: Path, overwrite: bool, create: bool = True) -> None:
     """Refuse a file or a non-empty folder (unless ``overwrite``); then create ``out``."""
     from nsi_jax.errors import ConfigError
@@ -211,38 +247,18 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         import jax
         import numpy as np
 
-        import nsi_jax
         from nsi_jax import engine, report
-        from nsi_jax.episodes import EpisodeSpec, push_body_ids
-        from nsi_jax.gains_io import gains_to_dict, load_gains
+        from nsi_jax.episodes import EpisodeSpec
+        from nsi_jax.gains_io import gains_to_dict
         from nsi_jax.metrics import aggregate
     if args.timings:
         phases.listen_to_jax()
     # before anything compiles, so every compile of this run can use (and fill) the cache
     cache = setup_compilation_cache(not args.no_cache)
-    if args.spec is not None:
-        try:
-            spec = EpisodeSpec.from_yaml(args.spec)
-        except ConfigError as e:
-            raise ConfigError(f"--spec: {e}") from e
-    else:
-        spec = EpisodeSpec()
-    if args.duration is not None:
-        spec = spec.replace(timing=dataclasses.replace(spec.timing, duration_s=args.duration))
     with phases("load_robot"):
         robot = _load_robot(args.robot)
-    try:
-        push_body_ids(robot, spec)
-    except ConfigError as e:
-        where = f"{args.spec}: " if args.spec else ""
-        raise ConfigError(f"--spec: {where}{e}") from e
-    if args.gains is not None:
-        try:
-            gains = load_gains(args.gains, robot)
-        except ConfigError as e:
-            raise ConfigError(f"--gains: {e}") from e
-    else:
-        gains = nsi_jax.Gains.default(robot)
+    spec = load_spec_arg(args, robot, EpisodeSpec())
+    gains = load_gains_arg(args, robot)
     _check_out_dir(out, args.overwrite)
 
     steps = spec.timing.steps

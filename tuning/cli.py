@@ -106,15 +106,13 @@ def _check_args(args) -> None:
 def _tune(args: argparse.Namespace) -> int:
     _check_args(args)
     t_process = time.perf_counter()
-    import dataclasses
 
     import jax
     import yaml
 
     import nsi_jax
-    from nsi_jax.episodes import EpisodeSpec, push_body_ids
     from nsi_jax.errors import ConfigError
-    from nsi_jax.gains_io import load_gains, save_gains
+    from nsi_jax.gains_io import save_gains
     from nsi_jax.report import _jsonable, _write_text, versions
 
     from . import objective as obj
@@ -125,18 +123,7 @@ def _tune(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     cache_root = base.setup_compilation_cache(not args.no_cache)
     robot = base._load_robot(args.robot)
-    spec = obj.DEFAULT_SPEC
-    if args.spec is not None:
-        try:
-            spec = EpisodeSpec.from_yaml(args.spec)
-        except ConfigError as e:
-            raise ConfigError(f"--spec: {e}") from e
-    if args.duration is not None:
-        spec = spec.replace(timing=dataclasses.replace(spec.timing, duration_s=args.duration))
-    try:
-        push_body_ids(robot, spec)
-    except ConfigError as e:
-        raise ConfigError(f"--spec: {e}") from e
+    spec = base.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
     objective = obj.ObjectiveSpec()
     if args.objective is not None:
         try:
@@ -149,13 +136,7 @@ def _tune(args: argparse.Namespace) -> int:
         param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen)
     except ConfigError as e:
         raise ConfigError(f"--param/--freeze: {e}") from e
-    if args.gains is not None:
-        try:
-            start = load_gains(args.gains, robot)
-        except ConfigError as e:
-            raise ConfigError(f"--gains: {e}") from e
-    else:
-        start = nsi_jax.Gains.default(robot)
+    start = base.load_gains_arg(args, robot)
     try:
         theta0 = param.init_theta(start)
     except ConfigError as e:
