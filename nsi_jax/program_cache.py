@@ -90,6 +90,12 @@ def _version(dist: str) -> str:
 
 def environment() -> dict[str, Any]:
     """The ingredients of every key that do not come from the caller."""
+    return {**_static_environment(), "x64": bool(jax.config.read("jax_enable_x64"))}
+
+
+@functools.lru_cache(maxsize=1)
+def _static_environment() -> dict[str, Any]:
+    """What cannot change within a process (looked up once, not at every call)."""
     from . import __version__
 
     devices = jax.devices()
@@ -102,7 +108,6 @@ def environment() -> dict[str, Any]:
         "mujoco_mjx": _version("mujoco-mjx"),
         "platform": devices[0].platform,
         "device_count": len(devices),
-        "x64": bool(jax.config.read("jax_enable_x64")),
     }
 
 
