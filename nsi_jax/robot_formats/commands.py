@@ -1,0 +1,154 @@
+"""``nsi-jax export`` and ``nsi-jax import`` (the parser lives in :mod:`nsi_jax.cli`).
+
+``export``: canonical gains YAML → a robot-side controller's YAML (via :func:`convert` unless
+the canonical file's ``meta.robot_side.family`` already is the target family, as after an
+``import`` or a tune within that family), header with provenance and the list of changes,
+which also go to stderr. ``import``: robot-side YAML → canonical gains YAML whose
+``meta.robot_side`` keeps the family, controller name, options and the parameters as read, so a
+later export to the same format writes the same numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def _destination(path: str, force: bool) -> Path:
+    from . import _check_destination
+
+    p = Path(path).expanduser()
+    _check_destination(p, force)
+    return p
+
+
+def _read_canonical(path: Path) -> dict:
+    import yaml
+
+    if not path.is_file():
+        raise ConfigError(f"{path}: gains file not found")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read gains file: {e}") from e
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from e
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected the canonical gains mapping (see nsi_jax.gains_io)")
+    return dict(data)
+
+
+def run_export(args: argparse.Namespace, load_robot) -> int:
+    """``nsi-jax export GAINS --format F -o FILE``; ``load_robot(name)`` is the CLI's cached
+    loader (errors name --robot)."""
+    import nsi_jax
+    from nsi_jax.gains_io import gains_from_dict
+
+    from . import convert, format_module, header_lines, write
+
+    src = Path(args.gains).expanduser()
+    out = _destination(args.output, args.force)  # before anything slow
+    format_module(args.format)
+    data = _read_canonical(src)
+    robot_name = args.robot or data.get("robot")
+    if not isinstance(robot_name, str):
+        raise ConfigError(f"{src}: robot: missing; the canonical file names its robot")
+    robot = load_robot(robot_name)
+    try:
+        gains = gains_from_dict(data, robot)
+    except ConfigError as e:
+        raise ConfigError(f"{src}: {e}") from e
+    meta = data.get("meta") or {}
+    side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else None
+    src_family = (side or {}).get("family") or meta.get("family")
+    src_options = dict((side or {}).get("options") or meta.get("family_options") or {})
+    if side and side.get("family") == args.format:
+        from . import RobotSideGains
+
+        mod = format_module(args.format)
+        mod.check_robot(robot)
+        rsg = RobotSideGains(
+            gains=gains,
+            family=args.format,
+            options=src_options,
+            controller_name=args.controller_name
+            or side.get("controller_name")
+            or mod.DEFAULT_CONTROLLER_NAME,
+            extra={"params": dict(side.get("params") or {})},
+        )
+        prior: list[str] = []
+        notes = [f"gains already in {args.format}'s convention (meta.robot_side): no conversion"]
+    else:
+        rsg, prior, notes = convert(
+            gains,
+            robot,
+            args.format,
+            source_family=src_family,
+            source_options=src_options,
+            controller_name=args.controller_name,
+        )
+        if src_family:
+            notes = [f"source gains in {src_family}'s convention (canonical meta)", *notes]
+    heldout = meta.get("heldout") if isinstance(meta.get("heldout"), Mapping) else None
+    header = header_lines(
+        version=nsi_jax.__version__,
+        source=str(src.resolve()),
+        robot=robot,
+        family=args.format,
+        controller_name=rsg.controller_name,
+        posture=None,
+        notes=notes,
+        metrics=heldout,
+    )
+    changes = write(
+        out,
+        rsg,
+        robot,
+        strict=args.strict,
+        clip=args.clip,
+        force=args.force,
+        header=header,
+        prior_changes=prior,
+    )
+    for c in changes:
+        print(f"nsi-jax: warning: {c}", file=sys.stderr)
+    print(
+        f"wrote {out} ({args.format}, controller {rsg.controller_name}); "
+        f"{len(changes)} change(s) listed in its header"
+    )
+    return 0
+
+
+def run_import(args: argparse.Namespace, load_robot) -> int:
+    """``nsi-jax import FILE --format F -o gains.yaml``."""
+    import nsi_jax
+    from nsi_jax.gains_io import save_gains
+
+    from . import format_module, read
+
+    src = Path(args.file).expanduser()
+    out = _destination(args.output, args.force)
+    format_module(args.format)
+    robot = load_robot(args.robot)
+    rsg = read(src, args.format, robot, controller_name=args.controller_name)
+    meta = {
+        "nsi_jax": nsi_jax.__version__,
+        "tool": "nsi-jax import",
+        "imported_from": str(src.resolve()),
+        "robot_side": {
+            "family": rsg.family,
+            "controller_name": rsg.controller_name,
+            "options": dict(rsg.options),
+            "params": dict(rsg.extra.get("params") or {}),
+        },
+    }
+    save_gains(out, rsg.gains, robot, overwrite=args.force, meta=meta)
+    print(
+        f"wrote {out} (canonical gains for {robot.name}, in {rsg.family}'s convention; "
+        f"meta.robot_side keeps the file's parameters)"
+    )
+    return 0
