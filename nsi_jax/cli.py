@@ -2,7 +2,8 @@
 
 Sub-commands: ``info`` (versions, devices, XLA flag state, built-in robots), ``simulate``
 (batched disturbance episodes: summary table, metrics.json, episodes.csv, plots) and
-``bench <name>`` (benchmarks that print ratios). Later work adds ``tune``, ``export``.
+``bench <name>`` (benchmarks that print ratios), ``export`` / ``import`` (robot-side controller
+YAML, :mod:`nsi_jax.robot_formats`); ``tune`` is added by :mod:`tuning.cli`.
 Bad input exits with status 2 and ONE line ``nsi-jax: error: ...`` on stderr naming the field.
 
 ``simulate`` keeps its caches (XLA executables and serialized traced programs, see
@@ -329,6 +330,53 @@ def _bench(args: argparse.Namespace) -> int:
     return int(mod.main(args.rest) or 0)
 
 
+ROBOT_FORMATS = ("franka_ros2", "crisp", "cartesian_impedance_controller")
+
+
+def _export(args: argparse.Namespace) -> int:
+    from nsi_jax.robot_formats.commands import run_export
+
+    return run_export(args, _load_robot)
+
+
+def _import(args: argparse.Namespace) -> int:
+    from nsi_jax.robot_formats.commands import run_import
+
+    return run_import(args, _load_robot)
+
+
+def _add_robot_file_commands(sub) -> None:
+    """``export`` and ``import`` (robot-side controller YAML; nsi_jax.robot_formats)."""
+    s = sub.add_parser(
+        "export",
+        help="write canonical gains as a robot-side controller's ROS 2 parameter YAML",
+        description="Convert canonical gains to the ros__parameters YAML of a robot-side "
+        "controller; what the target cannot hold exactly is listed in the header and on stderr.",
+    )
+    s.add_argument("gains", help="canonical gains YAML (nsi_jax_gains: 1)")
+    s.add_argument("--format", required=True, choices=ROBOT_FORMATS, help="target controller")
+    s.add_argument("-o", "--output", required=True, help="file to write (new, or --force)")
+    s.add_argument("--robot", default=None, help="robot (default: the gains file's robot)")
+    s.add_argument("--controller-name", default=None, help="the <name> of <name>: ros__parameters")
+    s.add_argument("--strict", action="store_true", help="refuse if anything would change")
+    s.add_argument("--clip", action="store_true", help="clamp out-of-range values (listed)")
+    s.add_argument("--force", action="store_true", help="replace an existing output file")
+    s.set_defaults(func=_export)
+    s = sub.add_parser(
+        "import",
+        help="read a robot-side controller's YAML back into canonical gains",
+        description="Read the gains of a robot-side controller's ros__parameters YAML into a "
+        "canonical gains file (the family, options and parameters are kept in meta.robot_side).",
+    )
+    s.add_argument("file", help="robot-side ROS 2 parameter YAML")
+    s.add_argument("--format", required=True, choices=ROBOT_FORMATS, help="its controller")
+    s.add_argument("-o", "--output", required=True, help="canonical gains YAML to write")
+    s.add_argument("--robot", default="panda", help="robot the gains are for (panda)")
+    s.add_argument("--controller-name", default=None, help="which <name> entry to read")
+    s.add_argument("--force", action="store_true", help="replace an existing output file")
+    s.set_defaults(func=_import)
+
+
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """The parser of the nsi_jax commands; ``extend(subparsers)`` adds more (the installed
     ``nsi-jax`` command is :func:`tuning.cli.main`, which adds ``tune``: nsi_jax never
@@ -371,6 +419,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     s.add_argument("name", choices=sorted(BENCHMARKS))
     s.add_argument("rest", nargs=argparse.REMAINDER, help="options passed to the benchmark")
     s.set_defaults(func=_bench)
+    _add_robot_file_commands(sub)
     return p
 
 
