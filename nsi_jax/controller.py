@@ -9,8 +9,10 @@ with x̃ = (p − p_d, e_R(R, R_d)), ``μ ẋ_d = Λ (J M⁻¹ C(q, q̇) − J̇
 ``J̄ = M⁻¹ Jᵀ Λ``. Written for one arm; batch with ``jax.vmap``.
 
 Controller state is explicit (:class:`ControllerState`): the last commanded torque, needed by
-the torque-rate limit. Order of the output stages: error clipping → law → rate limit on the
-commanded torque τ − g (as franka_ros does) → saturation of the total τ to the actuator limits.
+the torque-rate limit. Order of the output stages: error clipping → law (→ null-space torque
+clip → + C(q, q̇) q̇ if configured) → rate limit on the commanded torque τ − g (as franka_ros
+does) → output low-pass filter (crisp) → + g → saturation of the total τ to the actuator limits.
+The robot-side controllers' laws are configurations of this one law: :mod:`nsi_jax.families`.
 """
 
 from __future__ import annotations
@@ -22,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import damped_pinv, nullspace, rotations
 from . import damping as dmp
 from . import linalg as la
-from . import nullspace, rotations
 from ._mjx import mjx
 from .dynamics import Terms, coriolis_times, terms
 from .errors import ConfigError
@@ -35,6 +37,7 @@ from .target import Target
 PROJECTORS = ("dynamic", "kinematic", "none")
 BASES = ("auto", "cofactor", "partitioned", "partitioned_scaled", "orthonormal")
 ROTATION_ERRORS = ("axis_angle", "quaternion")
+ERROR_CLIPS = ("norm", "per_axis")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +68,28 @@ class ControllerConfig:
         they depend on the posture only, which moves little in 10 ms, and computing them (two
         matrix square roots) costs about one physics step. 1 = every step. Single calls
         without a step index (:func:`torque`, :func:`law`) always compute them fresh.
+      pinv_damping: None (default): the projector is built on the null-space basis Z (above).
+        A number λ ≥ 0: the robot-side form built on the damped pseudo-inverse of J instead
+        (:mod:`nsi_jax.damped_pinv`): "kinematic" ``I − Jᵀ (J Jᵀ + λ² I)⁻¹ J`` (franka_ros2,
+        Mayr's controller: λ = 0.2, which leaks into the task), "dynamic"
+        ``I − Jᵀ Mx J M⁻¹`` with ``Mx = (A² + λ² I)⁻¹ A``, ``A = J M⁻¹ Jᵀ`` (crisp).
+        Both equal the packages' SVD form ``V diag(σ/(σ² + λ²)) Uᵀ``.
+      coriolis_compensation: add ``c = C(q, q̇) q̇`` (``Terms.c``, MuJoCo's bias force minus
+        gravity) to the commanded torque before the rate limit (franka_ros2; crisp's
+        ``use_coriolis_compensation``). In the episode engine with an unknown payload, ``c``
+        also holds the payload's gravity (``Terms.c = qfrc_bias − g_nominal``).
+      max_delta_tau_Nm: limit on the change of τ − g per control step [Nm] (franka_ros 1.0,
+        crisp ``max_delta_tau`` 0.5, Mayr ``delta_tau_max`` 1.0); None = off. With
+        ``torque_rate_limit_Nm_per_s`` also set, the tighter of the two applies. Needs a
+        ControllerState.
+      error_clip: how ``max_position_error_m`` / ``max_rotation_error_rad`` clip: "norm"
+        (scale the 3-vector down to the limit) or "per_axis" (clamp each component to
+        ±limit, crisp's ``error_clip``).
+      null_torque_limit_Nm: clamp each component of the projected null-space torque P τ₀ to
+        ±this [Nm] (crisp ``nullspace.max_tau``, 5 Nm); None = off.
+      torque_filter: output low-pass ``τ_cmd ← (1 − β) τ_prev + β τ_cmd`` after the rate limit,
+        β = this in (0, 1] (crisp ``filter.output_torque``, 0.5); None = off. Needs a
+        ControllerState.
     """
 
     projector: str = "dynamic"
@@ -80,12 +105,19 @@ class ControllerConfig:
     task_inertia_damping: float = 1e-3
     control_dt_s: float | None = None
     damping_update_steps: int = 10
+    pinv_damping: float | None = None
+    coriolis_compensation: bool = False
+    max_delta_tau_Nm: float | None = None
+    error_clip: str = "norm"
+    null_torque_limit_Nm: float | None = None
+    torque_filter: float | None = None
 
     def __post_init__(self):
         for field, value, allowed in (
             ("projector", self.projector, PROJECTORS),
             ("basis", self.basis, BASES),
             ("rotation_error", self.rotation_error, ROTATION_ERRORS),
+            ("error_clip", self.error_clip, ERROR_CLIPS),
         ):
             if value not in allowed:
                 raise ConfigError(f"{field}: unknown value {value!r}; choose one of {allowed}")
@@ -94,10 +126,22 @@ class ControllerConfig:
             "max_position_error_m",
             "max_rotation_error_rad",
             "control_dt_s",
+            "max_delta_tau_Nm",
+            "null_torque_limit_Nm",
         ):
             v = getattr(self, field)
             if v is not None and not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"{field}: must be a positive number or None, got {v!r}")
+        v = self.pinv_damping
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise ConfigError(f"pinv_damping: must be a number >= 0 or None, got {v!r}")
+        v = self.torque_filter
+        if v is not None and not (np.isfinite(v) and 0 < v <= 1):
+            raise ConfigError(f"torque_filter: must be in (0, 1] or None, got {v!r}")
+        if not isinstance(self.coriolis_compensation, bool | np.bool_):
+            raise ConfigError(
+                f"coriolis_compensation: must be True or False, got {self.coriolis_compensation!r}"
+            )
         n = self.damping_update_steps
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
             raise ConfigError(f"damping_update_steps: must be an integer >= 1, got {n!r}")
@@ -105,6 +149,21 @@ class ControllerConfig:
             v = getattr(self, field)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{field}: must be >= 0, got {v!r}")
+
+    @property
+    def needs_state(self) -> bool:
+        """True when the law needs the previous commanded torque (rate limits, filter)."""
+        return (
+            self.torque_rate_limit_Nm_per_s is not None
+            or self.max_delta_tau_Nm is not None
+            or self.torque_filter is not None
+        )
+
+
+_NEEDS_STATE = (
+    "torque_rate_limit_Nm_per_s / max_delta_tau_Nm / torque_filter need the previous torque: "
+    "use nsi_jax.control(...) with a ControllerState, or set them to None"
+)
 
 
 class ControllerState(NamedTuple):
@@ -136,19 +195,23 @@ def _safe_norm(v: jax.Array) -> jax.Array:
     return jnp.where(sq > 0, jnp.sqrt(safe), 0.0)
 
 
-def _clip_norm(v: jax.Array, limit: float | None) -> jax.Array:
-    """Scale v down to norm ``limit`` if longer (finite gradient at v = 0)."""
+def _clip_norm(v: jax.Array, limit: float | None, mode: str = "norm") -> jax.Array:
+    """Scale v down to norm ``limit`` if longer (finite gradient at v = 0); mode "per_axis":
+    clamp each component to ±limit instead."""
     if limit is None:
         return v
+    if mode == "per_axis":
+        return jnp.clip(v, -limit, limit)
     norm = _safe_norm(v)
     return v * (limit / jnp.maximum(norm, limit))
 
 
 def task_error(t: Terms, target: Target, config: ControllerConfig) -> jax.Array:
     """x̃ (6,): position error p − p_d [m] and rotation error e_R [rad or sin(θ/2)], clipped."""
-    e_p = _clip_norm(t.p_world_ee - target.p_world_ee, config.max_position_error_m)
+    mode = config.error_clip
+    e_p = _clip_norm(t.p_world_ee - target.p_world_ee, config.max_position_error_m, mode)
     e_r = rotations.rotation_error(t.R_world_ee, target.R_world_ee, config.rotation_error)
-    e_r = _clip_norm(e_r, config.max_rotation_error_rad)
+    e_r = _clip_norm(e_r, config.max_rotation_error_rad, mode)
     return jnp.concatenate([e_p, e_r])
 
 
@@ -157,6 +220,10 @@ def projector(t: Terms, config: ControllerConfig) -> jax.Array:
     n = t.q.shape[0]
     if config.projector == "none":
         return jnp.eye(n, dtype=t.M.dtype)
+    if config.pinv_damping is not None:  # robot-side form on the damped pseudo-inverse of J
+        if config.projector == "kinematic":
+            return damped_pinv.projector_kinematic_damped(t.J, config.pinv_damping)
+        return damped_pinv.projector_dynamic_damped(t.J, t.M, config.pinv_damping)
     Z = nullspace.basis(t.J, config.basis)
     if config.projector == "kinematic":
         return nullspace.projector_kinematic(Z, config.projector_eps)
@@ -167,6 +234,10 @@ def project_null(t: Terms, config: ControllerConfig, tau0: jax.Array) -> jax.Arr
     """(n,) ``P τ₀`` with P of :func:`projector`, without forming the (n, n) matrix."""
     if config.projector == "none":
         return tau0
+    if config.pinv_damping is not None:
+        if config.projector == "kinematic":
+            return damped_pinv.project_kinematic_damped(t.J, tau0, config.pinv_damping)
+        return damped_pinv.project_dynamic_damped(t.J, t.M, tau0, config.pinv_damping)
     Z = nullspace.basis(t.J, config.basis)
     if config.projector == "kinematic":
         return nullspace.project_kinematic(Z, tau0, config.projector_eps)
@@ -244,6 +315,15 @@ def joint_velocity_for_feedforward(t: Terms, target: Target, config: ControllerC
     return la.spd_solve(t.M, t.J.T) @ la.spd_solve(A, target.xdot_world_ee)
 
 
+def _max_torque_step(config: ControllerConfig, dt: float) -> float | None:
+    """Largest change of τ − g per control step [Nm]: the tighter of the rate limit times dt
+    and ``max_delta_tau_Nm``; None when neither is set."""
+    steps = [s for s in (config.max_delta_tau_Nm,) if s is not None]
+    if config.torque_rate_limit_Nm_per_s is not None:
+        steps.append(config.torque_rate_limit_Nm_per_s * dt)
+    return min(steps) if steps else None
+
+
 def law(
     t: Terms,
     gains: Gains,
@@ -267,15 +347,19 @@ def law(
     if config.feedforward:
         F = F + feedforward_force(t, target, config, C_times)
     tau0 = -la.matvec(gains.K_null, t.q - target.q_null) - la.matvec(D_null, t.qdot)
-    tau_cmd = la.matvec(t.J.T, F) + project_null(t, config, tau0)
-    if config.torque_rate_limit_Nm_per_s is not None:
-        if state is None:
-            raise ConfigError(
-                "torque_rate_limit_Nm_per_s needs the previous torque: use nsi_jax.control(...) "
-                "with a ControllerState, or set torque_rate_limit_Nm_per_s=None"
-            )
-        step = config.torque_rate_limit_Nm_per_s * dt
-        tau_cmd = state.tau_cmd + jnp.clip(tau_cmd - state.tau_cmd, -step, step)
+    tau_null = project_null(t, config, tau0)
+    if config.null_torque_limit_Nm is not None:
+        tau_null = jnp.clip(tau_null, -config.null_torque_limit_Nm, config.null_torque_limit_Nm)
+    tau_cmd = la.matvec(t.J.T, F) + tau_null
+    if config.coriolis_compensation:
+        tau_cmd = tau_cmd + t.c
+    if config.needs_state and state is None:
+        raise ConfigError(_NEEDS_STATE)
+    max_step = _max_torque_step(config, dt)
+    if max_step is not None:
+        tau_cmd = state.tau_cmd + jnp.clip(tau_cmd - state.tau_cmd, -max_step, max_step)
+    if config.torque_filter is not None:
+        tau_cmd = state.tau_cmd + config.torque_filter * (tau_cmd - state.tau_cmd)
     tau = t.g + tau_cmd if config.gravity_compensation else tau_cmd
     if config.saturate:
         lim = jnp.asarray(torque_limits, tau.dtype)
@@ -327,9 +411,6 @@ def torque(
 
     For the torque-rate limit use :func:`control`, which carries the previous torque.
     """
-    if config.torque_rate_limit_Nm_per_s is not None:
-        raise ConfigError(
-            "torque_rate_limit_Nm_per_s needs the previous torque: use nsi_jax.control(...) "
-            "with a ControllerState, or set torque_rate_limit_Nm_per_s=None"
-        )
+    if config.needs_state:
+        raise ConfigError(_NEEDS_STATE)
     return control(robot, data, gains, target, ControllerState.zeros(robot), config, model)[0]
