@@ -7,6 +7,7 @@ in-process. Exactness claims are checked with ``==`` on the parsed YAML (no tole
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -471,6 +472,51 @@ def test_bad_wrong_robot_for_format(tmp_path):
         rf.convert(nsi_jax.Gains.default(arm6), arm6, "franka_ros2")
     with pytest.raises(nsi_jax.ConfigError, match="not on robot 'arm6'"):
         rf.write(tmp_path / "x.yaml", dataclasses.replace(rsg, family="franka_ros2"), arm6)
+
+
+def test_bad_wrong_robot_for_file(tmp_path, capsys):
+    doc = {
+        "ci": {
+            "ros__parameters": {
+                "task": {
+                    **{f"k_pos_{a}": 400.0 for a in "xyz"},
+                    **{f"k_rot_{a}": 20.0 for a in "xyz"},
+                },
+                "nullspace": {"stiffness": 1.0, "weights": {"fr3_joint1": {"value": 0.5}}},
+            }
+        }
+    }
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    err = _import_error(tmp_path, capsys, path, family="crisp")
+    assert "'fr3_joint1' is not a joint of robot 'panda'" in err
+
+
+def test_read_without_robot(tmp_path):
+    """franka_ros2 files are for 7-joint arms; crisp / Mayr files need their 'joints'."""
+    rsg = rf.read(_franka_file(tmp_path, GOOD), "franka_ros2")
+    assert np.asarray(rsg.gains.K_null).shape == (7, 7)
+    assert float(np.asarray(rsg.gains.K_task)[3, 3]) == 20.0
+    params = {"stiffness": {"translation": {a: 100.0 for a in "xyz"}}}
+    params["stiffness"]["rotation"] = {a: 10.0 for a in "xyz"}
+    params["stiffness"]["nullspace_stiffness"] = 2.0
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump({"m": {"ros__parameters": params}}))
+    with pytest.raises(nsi_jax.ConfigError, match="does not list its 'joints'"):
+        rf.read(path, "cartesian_impedance_controller")
+    params["joints"] = ["a", "b", "c", "d", "e", "f"]
+    path.write_text(yaml.safe_dump({"m": {"ros__parameters": params}}))
+    rsg = rf.read(path, "cartesian_impedance_controller")
+    assert np.asarray(rsg.gains.K_null).shape == (6, 6)
+
+
+def test_provenance_line_is_the_canonical_meta(tmp_path, capsys, panda, exact_gains):
+    meta = {"seed": 3, "spec": {"timing": {"duration_s": 1.0}}, "heldout": {"after": {"l": 1.0}}}
+    src = canonical(tmp_path, panda, exact_gains, meta=meta)
+    out = tmp_path / "c.yaml"
+    assert run(["export", str(src), "--format", "crisp", "-o", str(out)], capsys)[0] == 0
+    (line,) = [ln for ln in out.read_text().splitlines() if ln.startswith("# nsi_jax_prov")]
+    assert json.loads(line[len("# nsi_jax_provenance: ") :]) == meta
 
 
 def test_bad_unwritable_destination(tmp_path, capsys, panda, exact_gains):

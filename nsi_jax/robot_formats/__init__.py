@@ -20,11 +20,13 @@ rsg.options)`` with ``rsg.gains`` (see :mod:`nsi_jax.robot_formats.common`).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 import yaml
@@ -61,6 +63,8 @@ def from_params(params: Mapping, family: str, robot, where: str = "parameters"):
     """(Gains in ``family``'s convention, options) from flat parameters; ConfigError names the
     key."""
     mod = format_module(family)
+    if hasattr(mod, "check_params"):
+        mod.check_params(params, robot, where)
     check_keys(params, where, mod.known_keys(robot), mod.SECTIONS)
     gains, options = mod.from_params(dict(params), robot, where)
     try:
@@ -174,17 +178,44 @@ def _select(data, where: str, controller_name: str | None) -> tuple[str, Mapping
     return str(name), params
 
 
+@dataclasses.dataclass(frozen=True)
+class _Shape:
+    """What reading needs of a robot when none is given: joint count, names, dtype."""
+
+    name: str
+    n: int
+    joint_names: tuple[str, ...]
+    dtype: Any = np.float32
+    gain_bounds: Mapping = dataclasses.field(default_factory=dict)
+
+
+def _shape_from_file(params: Mapping, family: str, where: str) -> _Shape:
+    if family == "franka_ros2":
+        return _Shape("panda", 7, tuple(f"panda_joint{i}" for i in range(1, 8)))
+    joints = params.get("joints")
+    if isinstance(joints, list) and joints and all(isinstance(j, str) for j in joints):
+        return _Shape("robot", len(joints), tuple(joints))
+    raise ConfigError(
+        f"{where}: the file does not list its 'joints'; pass the robot (read(..., robot) / "
+        "--robot) so the null-space gains get one entry per joint"
+    )
+
+
 def read(
-    path: str | Path, family: str, robot, *, controller_name: str | None = None
+    path: str | Path, family: str, robot=None, *, controller_name: str | None = None
 ) -> RobotSideGains:
-    """Read a robot-side YAML file of ``family`` for ``robot`` (joint count and names).
+    """Read a robot-side YAML file of ``family`` for ``robot`` (joint count, names, dtype).
+
+    Without ``robot``: franka_ros2 files are for a 7-joint Franka arm; crisp and
+    cartesian_impedance_controller files must list their ``joints`` (float32 gains).
 
     Raises:
       ConfigError: file missing, not YAML, unknown/missing key, wrong type, non-finite or
         negative value, invalid gains; the message starts with the path and names the key.
     """
     mod = format_module(family)
-    mod.check_robot(robot)
+    if robot is not None:
+        mod.check_robot(robot)
     p = Path(path).expanduser()
     if not p.is_file():
         raise ConfigError(f"{p}: file not found")
@@ -197,6 +228,8 @@ def read(
     name, tree = _select(data, str(p), controller_name)
     where = f"{p}: {name}.ros__parameters"
     params = flatten(tree, where)
+    if robot is None:
+        robot = _shape_from_file(params, family, where)
     gains, options = from_params(params, family, robot, where)
     return RobotSideGains(gains, family, options, name, extra={"params": params})
 

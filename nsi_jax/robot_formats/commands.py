@@ -11,11 +11,16 @@ later export to the same format writes the same numbers.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Mapping
 from pathlib import Path
 
 from ..errors import ConfigError
+
+PROVENANCE_KEY = "nsi_jax_provenance: "
+"""Header line (after '# ') holding the canonical file's ``meta`` as JSON (tuning.check reads
+it back: spec, objective, settings, held-out metrics)."""
 
 
 def _destination(path: str, force: bool) -> Path:
@@ -94,6 +99,7 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
         if src_family:
             notes = [f"source gains in {src_family}'s convention (canonical meta)", *notes]
     heldout = meta.get("heldout") if isinstance(meta.get("heldout"), Mapping) else None
+    provenance = {k: v for k, v in meta.items() if k != "robot_side"}
     header = header_lines(
         version=nsi_jax.__version__,
         source=str(src.resolve()),
@@ -104,6 +110,8 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
         notes=notes,
         metrics=heldout,
     )
+    if provenance:  # one JSON line (nsi-jax check re-simulates the tune's held-out set from it)
+        header.append(PROVENANCE_KEY + json.dumps(provenance, sort_keys=True, default=str))
     changes = write(
         out,
         rsg,

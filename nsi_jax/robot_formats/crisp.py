@@ -88,6 +88,19 @@ def _weight_key(joint: str) -> str:
     return f"nullspace.weights.{joint}.value"
 
 
+def check_params(params: dict, robot, where: str) -> None:
+    """Null-space weights must name the robot's joints (a wrong robot shows up here)."""
+    prefix = "nullspace.weights."
+    for key in params:
+        if key.startswith(prefix):
+            joint = key[len(prefix) :].rsplit(".value", 1)[0]
+            if key != _weight_key(joint) or joint not in robot.joint_names:
+                raise ConfigError(
+                    f"{where}: '{key}': {joint!r} is not a joint of robot {robot.name!r} "
+                    f"({', '.join(robot.joint_names)}); pass the robot these gains are for"
+                )
+
+
 def known_keys(robot) -> set[str]:
     return {*GAIN_KEYS, *OPTION_KEYS, *(_weight_key(j) for j in robot.joint_names)}
 
