@@ -26,6 +26,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from nsi_jax.robot_cli import add_robot_args, add_robot_command
+
 if TYPE_CHECKING:
     from nsi_jax._timings import Phases
 
@@ -95,19 +97,13 @@ def setup_compilation_cache(enabled: bool = True) -> Path | None:
     return cache.enable()
 
 
-_ROBOTS: dict[str, object] = {}
+def _load_robot(name: str, **options):
+    """load_robot, cached per (name, options) in this process (compiled functions are cached
+    per Robot). Without ``options``, the robot options (``--ee``, ``--joints``, ...) of the
+    command line being run (see :mod:`nsi_jax.robot_cli`)."""
+    from nsi_jax import robot_cli
 
-
-def _load_robot(name: str):
-    """load_robot, cached per name in this process (compiled functions are cached per Robot)."""
-    import nsi_jax
-
-    if name not in _ROBOTS:
-        try:
-            _ROBOTS[name] = nsi_jax.load_robot(name)
-        except nsi_jax.NsiJaxError as e:
-            raise type(e)(f"--robot: {e}") from e
-    return _ROBOTS[name]
+    return robot_cli.load_robot_cached(name, **(options or robot_cli.CLI_OPTIONS))
 
 
 def load_spec_arg(args: argparse.Namespace, robot, default):
@@ -393,7 +389,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
         description="Simulate a batch of sampled disturbance episodes of the closed loop and "
         "write metrics.json, episodes.csv, envelope.png and by_body.png to --out.",
     )
-    s.add_argument("--robot", default="panda", help="built-in name or model path (panda)")
+    add_robot_args(s)
     s.add_argument("--episodes", type=int, default=4096, help="number of episodes (4096)")
     s.add_argument(
         "--duration", type=float, default=None, help="episode length [s] (overrides the spec)"
@@ -420,14 +416,21 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
     s.add_argument("rest", nargs=argparse.REMAINDER, help="options passed to the benchmark")
     s.set_defaults(func=_bench)
     _add_robot_file_commands(sub)
+    add_robot_command(sub)
+    for command in sub.choices.values():  # every command that takes --robot takes --ee ...
+        opts = command._option_string_actions
+        if "--robot" in opts and "--ee" not in opts:
+            add_robot_args(command, default=None)
     return p
 
 
 def main(argv: Sequence[str] | None = None, extend=None) -> int:
     import nsi_jax  # noqa: F401  (sets the XLA flag before jax starts; imports no jax)
+    from nsi_jax import robot_cli
     from nsi_jax.errors import NsiJaxError
 
     args = build_parser(extend).parse_args(argv)
+    robot_cli.CLI_OPTIONS = robot_cli.robot_options(args)
     try:
         return int(args.func(args))
     except NsiJaxError as e:
@@ -436,6 +439,8 @@ def main(argv: Sequence[str] | None = None, extend=None) -> int:
     except KeyboardInterrupt:
         print("nsi-jax: interrupted", file=sys.stderr)
         return 130
+    finally:
+        robot_cli.CLI_OPTIONS = {}
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ controller accepts. Built-in robots live in ``assets/<name>/robot.yaml`` (shippe
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ import yaml
 
 from ._mjx import mjx
 from .errors import RobotFileNotFoundError, RobotModelError
+from .robot_plant import LoadReport, Plant, build_plant, manipulability
 
 TASK_DIM = 6
 """m: task-space dimension (position + orientation)."""
@@ -30,6 +31,10 @@ _METADATA_KEYS = {
     "description",
     "model",
     "ee_site",
+    "ee",
+    "ee_offset_m",
+    "joints",
+    "contacts",
     "q0_rad",
     "torque_limits_Nm",
     "velocity_limits_rad_s",
@@ -79,6 +84,7 @@ class Robot:
       gain_bounds: robot-side gain bounds, ``{key: (low, high)}``.
       path: the MJCF file.
       metadata: the raw ``robot.yaml`` mapping (empty for a bare MJCF).
+      report: :class:`~nsi_jax.robot_plant.LoadReport` of how the plant was built.
     """
 
     name: str
@@ -101,6 +107,7 @@ class Robot:
     dof_is_hinge: np.ndarray  # (n,) bool; False means slide
     dof_body: np.ndarray  # (n,) body id of each dof
     data_template: mjx.Data  # a zero mjx.Data matching mjx_model (same dtype)
+    report: LoadReport | None = None  # what load_robot understood and changed (robot inspect)
 
     @property
     def r(self) -> int:
@@ -200,9 +207,10 @@ def _load_metadata(path: Path) -> dict[str, Any]:
         raise RobotModelError(
             f"'{path}': unknown key(s) {sorted(unknown)}; allowed: {sorted(_METADATA_KEYS)}"
         )
-    for key in ("model", "ee_site"):
-        if key not in meta:
-            raise RobotModelError(f"'{path}': required key '{key}' is missing")
+    if "model" not in meta:
+        raise RobotModelError(f"'{path}': required key 'model' is missing")
+    if "ee_site" not in meta and "ee" not in meta:
+        raise RobotModelError(f"'{path}': required key 'ee' (a site or body) is missing")
     bounds = meta.get("gain_bounds") or {}
     unknown = set(bounds) - _GAIN_BOUND_KEYS
     if unknown:
@@ -237,83 +245,92 @@ def load_robot(
     ee_site: str | None = None,
     dtype: Any = jnp.float32,
     joint_limits: bool = False,
+    *,
+    ee: str | None = None,
+    ee_offset_m: Sequence[float] | None = None,
+    joints: Sequence[str] | None = None,
+    contacts: bool | None = None,
+    meshes: str = "load",
+    torque_limits_Nm: Sequence[float] | None = None,
 ) -> Robot:
     """Load a built-in robot by name (``"panda"``, ``"iiwa14"``) or a model by path.
 
+    Any MJCF arm loads (see :mod:`nsi_jax.robot_plant`): the plant (``Robot.mj_model``) is the
+    chain from the base to the end-effector, driven only by the impedance law; the model's own
+    actuators are deleted, joints off the chain (fingers) are welded at their keyframe
+    ``home`` (or ``qpos0``) position, contacts are off. ``Robot.report`` says what was done.
+
     Args:
       name_or_path: built-in name, a ``robot.yaml``, a folder holding one, or an MJCF ``.xml``.
-      ee_site: end-effector site; defaults to the metadata's ``ee_site`` (required for a bare
-        ``.xml``).
+      ee_site: end-effector site (kept for compatibility; same as ``ee``).
       dtype: floating dtype of the JAX model (float64 needs ``jax_enable_x64``).
       joint_limits: keep MuJoCo's joint-limit constraints in the simulation. Off by default:
         with them MJX runs its constraint solver every step (about 5x slower at batch 1024)
         and reverse-mode gradients through the solver's while loop fail. The ranges stay in
         ``Robot.q_limits`` either way; an impedance controller near a joint limit is a
         failure on the real robot too (Franka stops with a reflex).
+      ee: end-effector frame: a site, or a body (then ``ee_offset_m`` places the frame);
+        defaults to the metadata's ``ee`` / ``ee_site`` (required for a bare ``.xml``).
+      ee_offset_m: (3,) [m] offset of the end-effector frame in the site's or body's frame.
+      joints: the arm's joints (default: every joint on the chain to ``ee``); others are held.
+      contacts: keep the model's contacts (default False: every geom's contype/conaffinity 0).
+      meshes: "load" (missing mesh files are an error) or "drop" (delete mesh geoms).
+      torque_limits_Nm: (n,) [Nm or N]; overrides the metadata and the model.
 
     Raises:
-      RobotModelError: unknown name, unparsable MJCF (with MuJoCo's message), missing site,
-        fewer than 6 joints, free or ball joints, malformed metadata.
-      RobotFileNotFoundError: the file does not exist.
+      RobotModelError: unknown name, unparsable MJCF (with MuJoCo's message), no end-effector
+        frame, a floating base, fewer than 6 arm joints, a joint list off the chain, no torque
+        limit anywhere, a constraint coupling the arm to a held part, malformed metadata.
+      RobotFileNotFoundError: the file (or a mesh file) does not exist.
     """
     xml, meta = _resolve(name_or_path)
-    try:
-        mj = mujoco.MjModel.from_xml_path(str(xml))
-    except ValueError as e:
-        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
+    where = xml if not meta else Path(xml.parent / "robot.yaml")
+    frame = ee or ee_site or meta.get("ee") or meta.get("ee_site")
+    if ee_offset_m is None:
+        ee_offset_m = meta.get("ee_offset_m")
+    if joints is None:
+        joints = meta.get("joints")
+    if contacts is None:
+        contacts = bool(meta.get("contacts", False))
+    plant = build_plant(xml, frame, ee_offset_m, joints, contacts, meshes)
+    mj = plant.model
     if not joint_limits:
         mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
-
-    site = ee_site or meta.get("ee_site")
-    sites = [mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(mj.nsite)]
-    if site is None:
-        raise RobotModelError(
-            f"no end-effector site given for '{xml}'; pass ee_site=... (sites: {sites})"
-        )
-    site_id = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, site)
-    if site_id < 0:
-        raise RobotModelError(f"site {site!r} not in model '{xml}'; sites: {sites}")
-
-    bad = {int(mujoco.mjtJoint.mjJNT_FREE): "free", int(mujoco.mjtJoint.mjJNT_BALL): "ball"}
-    for j in range(mj.njnt):
-        if int(mj.jnt_type[j]) in bad:
-            jn = mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_JOINT, j)
-            raise RobotModelError(
-                f"joint {jn!r} in '{xml}' is a {bad[int(mj.jnt_type[j])]} joint; nsi_jax supports "
-                "fixed-base arms of hinge and slide joints only (weld the base to the world)"
-            )
+    site_id = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, plant.ee_site)
     n = mj.nv
-    if n < TASK_DIM:
-        raise RobotModelError(
-            f"model '{xml}' has {n} joints; Cartesian impedance in 6-D needs at least 6 "
-            "(redundancy r = n - 6 >= 0)"
-        )
-    joint_names = tuple(
-        mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}" for j in range(mj.njnt)
-    )
+    joint_names = plant.arm_joints
 
-    where = xml if not meta else Path(xml.parent / "robot.yaml")
     q0 = _vector(meta, "q0_rad", n, where)
+    q0_source = "robot.yaml q0_rad"
     if q0 is None:
-        key = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, "home")
-        q0 = mj.key_qpos[key].copy() if key >= 0 else mj.qpos0.copy()
-    tau = _vector(meta, "torque_limits_Nm", n, where)
-    if tau is None:
-        tau = _torque_limits_from_actuators(mj)
-    if np.any(tau <= 0):
-        raise RobotModelError(f"'{where}': torque limits must be positive, got {tau.tolist()}")
+        q0 = plant.held_qpos[plant.arm_qpos_original].copy()
+        q0_source = plant.held_from
+    tau, tau_src = _torque_limits(meta, torque_limits_Nm, plant, where)
     vel = _vector(meta, "velocity_limits_rad_s", n, where)
+    vel_src = ("robot.yaml",) * n
     if vel is None:
         vel = np.full(n, np.inf)
+        vel_src = (
+            "none (MJCF has no velocity limits; add velocity_limits_rad_s to robot.yaml)",
+        ) * n
     qlim = np.where(mj.jnt_limited[:, None].astype(bool), mj.jnt_range, np.array([-np.inf, np.inf]))
     bounds = {k: tuple(float(x) for x in v) for k, v in (meta.get("gain_bounds") or {}).items()}
+    report = LoadReport(
+        **plant.report_parts,
+        q0_source=q0_source,
+        torque_limits_Nm=tuple(float(x) for x in tau),
+        torque_limit_sources=tau_src,
+        velocity_limits_rad_s=tuple(float(x) for x in vel),
+        velocity_limit_sources=vel_src,
+        manipulability_q0=manipulability(mj, site_id, q0),
+    )
 
     mjx_model = _put_model(mj, jnp.dtype(dtype))
     return Robot(
         name=str(meta.get("name", xml.stem)),
         mj_model=mj,
         mjx_model=mjx_model,
-        ee_site=site,
+        ee_site=plant.ee_site,
         ee_site_id=int(site_id),
         ee_body_id=int(mj.site_bodyid[site_id]),
         n=int(n),
@@ -329,16 +346,36 @@ def load_robot(
         dof_is_hinge=np.asarray(mj.jnt_type[mj.dof_jntid] == mujoco.mjtJoint.mjJNT_HINGE),
         dof_body=np.asarray(mj.dof_bodyid, dtype=np.int64),
         data_template=_make_data(mjx_model),
+        report=report,
     )
 
 
-def _torque_limits_from_actuators(mj: mujoco.MjModel) -> np.ndarray:
-    """Per-joint |τ| limit from motor actuators' ctrlrange x gear; inf where none."""
-    tau = np.full(mj.nv, np.inf)
-    for a in range(mj.nu):
-        if mj.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or not mj.actuator_ctrllimited[a]:
-            continue
-        dof = mj.jnt_dofadr[mj.actuator_trnid[a, 0]]
-        lim = np.max(np.abs(mj.actuator_ctrlrange[a])) * abs(mj.actuator_gear[a, 0])
-        tau[dof] = lim
-    return tau
+def _torque_limits(
+    meta: Mapping[str, Any], given: Sequence[float] | None, plant: Plant, where: Path
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(n,) |τ| limits and their sources: argument, robot.yaml, the model's actuators/joints."""
+    n = len(plant.arm_joints)
+    if given is not None:
+        tau = _vector({"torque_limits_Nm": given}, "torque_limits_Nm", n, Path("torque_limits_Nm"))
+        src = ("torque_limits_Nm argument",) * n
+    else:
+        tau = _vector(meta, "torque_limits_Nm", n, where)
+        src = ("robot.yaml torque_limits_Nm",) * n
+    if tau is None:
+        missing = [
+            name
+            for name, lim in zip(plant.arm_joints, plant.actuator_limits, strict=True)
+            if lim is None
+        ]
+        if missing:
+            raise RobotModelError(
+                f"no torque limit for joint(s) {missing} of '{plant.report_parts['source']}': no "
+                "actuator forcerange, motor ctrlrange or joint actuatorfrcrange; give "
+                "torque_limits_Nm (one per arm joint) in a robot.yaml (nsi-jax robot init "
+                "--torque-limits ...) or to load_robot(..., torque_limits_Nm=[...])"
+            )
+        tau = np.array([lim[0] for lim in plant.actuator_limits])
+        src = tuple(lim[1] for lim in plant.actuator_limits)
+    if np.any(tau <= 0):
+        raise RobotModelError(f"'{where}': torque limits must be positive, got {tau.tolist()}")
+    return tau, src

@@ -86,8 +86,11 @@ def test_bare_xml_needs_site(tmp_path):
     p.write_text(_chain_xml(7))
     with pytest.raises(RobotModelError, match="pass ee_site"):
         nsi_jax.load_robot(p)
-    r = nsi_jax.load_robot(p, ee_site="ee")
-    assert r.n == 7 and np.all(np.isinf(r.torque_limits))
+    # no actuator, no robot.yaml: no torque limit anywhere is an error naming the fix
+    with pytest.raises(RobotModelError, match="no torque limit.*torque_limits_Nm"):
+        nsi_jax.load_robot(p, ee_site="ee")
+    r = nsi_jax.load_robot(p, ee_site="ee", torque_limits_Nm=[5.0] * 7)
+    assert r.n == 7 and np.all(r.torque_limits == 5.0)
 
 
 def test_fewer_than_six_dof(tmp_path):
