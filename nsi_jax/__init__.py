@@ -64,6 +64,7 @@ _SUBMODULES = frozenset(
         "program_cache",
         "report",
         "robot",
+        "robot_formats",
         "rotations",
         "sim",
         "target",
