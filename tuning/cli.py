@@ -264,11 +264,114 @@ def _bar(total: int, initial: int, enabled: bool):
     )
 
 
+def add_check(sub) -> None:
+    s = sub.add_parser(
+        "check",
+        help="re-simulate a gains file with the law the robot runs; robustness margins",
+        description="Load a canonical or robot-side gains file, re-simulate the held-out "
+        "disturbance set of its tuning run with the law the robot will run, print the figures "
+        "next to those recorded at tuning time (warning where they differ beyond sampling "
+        "noise) and the robustness margins: the largest extra delay and payload at which no "
+        "held-out episode diverges and the peak position error stays within --peak-limit-mm.",
+    )
+    s.add_argument("file", help="gains file (canonical gains.yaml or an exported robot file)")
+    s.add_argument("--robot", default="panda", help="built-in name or model path (panda)")
+    s.add_argument(
+        "--format",
+        default="canonical",
+        help="canonical | franka_ros2 | crisp | cartesian_impedance_controller (canonical)",
+    )
+    s.add_argument("--episodes", type=int, default=None, help="held-out episodes (recorded)")
+    s.add_argument("--seed", type=int, default=None, help="held-out seed (recorded)")
+    s.add_argument("--peak-limit-mm", type=float, default=50.0, help="margin criterion (50)")
+    s.add_argument("--max-extra-delay", type=int, default=20, help="delay search [steps] (20)")
+    s.add_argument("--max-payload-kg", type=float, default=5.0, help="payload search [kg] (5)")
+    s.add_argument("--no-margins", action="store_true", help="skip the robustness margins")
+    s.add_argument("--json", default=None, help="also write the results to this JSON file")
+    s.add_argument("--no-cache", action="store_true", help="no caches (trace, compile anew)")
+    s.set_defaults(func=_check)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from nsi_jax.errors import ConfigError
+
+    from . import check as chk
+
+    if args.format not in chk.FORMATS:
+        raise ConfigError(f"--format: unknown {args.format!r}; choose one of {list(chk.FORMATS)}")
+    if not Path(args.file).expanduser().is_file():
+        raise ConfigError(f"file '{args.file}' not found")
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError(f"--episodes: must be >= 1, got {args.episodes}")
+    settings = chk.MarginSettings(
+        peak_limit_m=args.peak_limit_mm * 1e-3,
+        max_extra_delay_steps=args.max_extra_delay,
+        max_payload_kg=args.max_payload_kg,
+    )
+    if args.json is not None and Path(args.json).expanduser().exists():
+        raise ConfigError(f"--json: '{args.json}' exists; choose a new file")
+    t0 = time.perf_counter()
+    base.setup_compilation_cache(not args.no_cache)
+    robot = base._load_robot(args.robot)
+    src = chk.load_source(args.file, robot, args.format)
+    ho = chk.heldout_setup(src.provenance, args.episodes, args.seed)
+    law = src.family or "nsi_jax"
+    print(
+        f"nsi-jax check: {src.path} ({src.fmt}, law: {law}) robot={robot.name} "
+        f"held-out {ho.episodes} episodes, seed {ho.seed}",
+        flush=True,
+    )
+    now, res, losses = chk.evaluate(robot, src, ho)
+    recorded = (src.provenance.get("heldout") or {}).get("after") or {}
+    doc = {"file": str(src.path), "format": src.fmt, "law": law, "heldout": now}
+    if recorded:
+        rows = chk.compare(recorded, now, res.metrics, losses, ho.as_recorded)
+        print(chk.compare_table(rows))
+        differs = [r["key"] for r in rows if not r["ok"]]
+        if differs:
+            print(
+                f"nsi-jax: warning: {', '.join(differs)} differ from the figures recorded at "
+                "tuning time beyond sampling noise: the robot will not do what the tune "
+                "measured (other law, spec or robot model?)",
+                file=sys.stderr,
+            )
+        doc["recorded"], doc["comparison"] = recorded, rows
+    else:
+        print("no figures recorded in the file (not from nsi-jax tune): held-out now:")
+        print(report_table(now))
+    if not args.no_margins:
+        m = chk.margins(robot, src, ho, settings)
+        print(chk.margins_text(m))
+        doc["margins"] = m
+    if args.json is not None:
+        from nsi_jax.gains_io import _write_text_atomic
+        from nsi_jax.report import _jsonable
+
+        _write_text_atomic(
+            Path(args.json).expanduser(), json.dumps(_jsonable(doc), indent=2) + "\n", False
+        )
+    print(f"checked in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def report_table(summary) -> str:
+    from .report import SUMMARY_ROWS, _fmt
+
+    return "\n".join(
+        f"{label:<34}{unit:<6}{_fmt(summary.get(k)):>11}" for k, label, unit in SUMMARY_ROWS
+    )
+
+
+def _extend(sub) -> None:
+    add_tune(sub)
+    add_check(sub)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
     base.BENCHMARKS.setdefault("grad", "tuning.bench_grad")
     base.BENCHMARKS.setdefault("sweep", "tuning.sweep")
-    return base.main(argv, extend=add_tune)
+    return base.main(argv, extend=_extend)
 
 
 if __name__ == "__main__":
