@@ -237,6 +237,41 @@ def test_unit_mass_to_factors_is_posture_free(panda):
     assert not any("posture" in c for c in changes + notes)
 
 
+def test_cross_family_franka_to_crisp(tmp_path, capsys, panda):
+    """franka_ros2 file -> import -> export crisp: the quaternion-error stiffness is halved
+    (same small-angle stiffness) and Franka's derived rotational damping 2 sqrt(K_f) is kept
+    as absolute damping (then all six are written as absolute values)."""
+    fr = _franka_file(tmp_path, GOOD)
+    back = tmp_path / "back.yaml"
+    assert run(["import", str(fr), "--format", "franka_ros2", "-o", str(back)], capsys)[0] == 0
+    out = tmp_path / "c.yaml"
+    assert run(["export", str(back), "--format", "crisp", "-o", str(out)], capsys)[0] == 0
+    p = params_of(out)
+    assert p["task.k_rot_x"] == 10.0 and p["task.k_pos_x"] == 200.0
+    assert p["task.d_rot_x"] == common.f32(2 * np.sqrt(20.0))
+    assert p["task.d_pos_x"] == common.f32(2 * np.sqrt(200.0))  # all six written out
+    assert p["nullspace.projector_type"] == "kinematic"  # Franka's projector, which crisp has
+
+
+def test_controller_name_selects_and_names(tmp_path, capsys, panda, exact_gains):
+    doc = {
+        "controller_manager": {"ros__parameters": {"update_rate": 1000}},
+        "a": {"ros__parameters": GOOD},
+        "b": {"ros__parameters": {**GOOD, "translational_stiffness": 500.0}},
+    }
+    path = tmp_path / "two.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(nsi_jax.ConfigError, match="pass --controller-name"):
+        rf.read(path, "franka_ros2", panda)
+    rsg = rf.read(path, "franka_ros2", panda, controller_name="b")
+    assert float(np.asarray(rsg.gains.K_task)[0, 0]) == 500.0
+    src = canonical(tmp_path, panda, exact_gains)
+    out = tmp_path / "named.yaml"
+    argv = ["export", str(src), "--format", "crisp", "-o", str(out), "--controller-name", "ci"]
+    assert run(argv, capsys)[0] == 0
+    assert list(body(out)) == ["ci"]
+
+
 def test_crisp_reads_weights_projector_and_options(tmp_path, panda):
     names = panda.joint_names
     doc = {
