@@ -17,7 +17,8 @@ step; the robot adds gravity itself.
 
 Ranges checked on export: translational 10–3000 N/m and rotational 1–300 Nm/rad (Franka's
 built-in Cartesian impedance limits, shared/design/robot_side.md), null space 0–100 (the
-franka_ros range).
+franka_ros range), each narrowed by the robot's ``gain_bounds``; both apply to the numbers in
+the file (so to the quaternion-error rotational stiffness, 2× ours).
 """
 
 from __future__ import annotations
