@@ -191,3 +191,31 @@ def test_check_missing_file(tmp_path, capsys):
     code = main(["check", str(tmp_path / "nope.yaml")])
     err = capsys.readouterr().err
     assert code == 2 and "not found" in err
+
+
+def test_check_record_stores_the_margins(panda, recorded_file, tmp_path, capsys, monkeypatch):
+    """--record adds meta.margins to a copy of the canonical file; gains and the rest of meta
+    stay as they were. Same search settings as the margins test (same compiled program)."""
+    import yaml
+
+    from nsi_jax.gains_io import load_gains
+
+    monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
+    path = tmp_path / "gains.yaml"
+    path.write_bytes(recorded_file.read_bytes())
+    before = yaml.safe_load(path.read_text())
+    peak_mm = before["meta"]["heldout"]["after"]["peak_pos_mm"]
+    args = ["check", str(path), "--record", "--max-extra-delay", "12", "--max-payload-kg", "4"]
+    code = main([*args, "--peak-limit-mm", str(1.3 * peak_mm)])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "robustness margins" in out.out
+    after = yaml.safe_load(path.read_text())
+    margins = after["meta"].pop("margins")
+    assert margins["nominal_passes"] and margins["extra_delay_steps"] >= 0
+    assert after["meta"] == before["meta"]
+    g0, g1 = load_gains(recorded_file, panda), load_gains(path, panda)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # --record needs a canonical file and the margins
+    assert main(["check", str(path), "--record", "--no-margins"]) == 2

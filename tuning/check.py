@@ -102,13 +102,13 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
 
         gains = load_gains(p, robot)
         data = yaml.safe_load(text) or {}
-        meta = data.get("meta") or {} if isinstance(data, dict) else {}
-        family = meta.get("family") if isinstance(meta, dict) else None
-        options = (meta.get("family_options") or {}) if isinstance(meta, dict) else {}
+        meta = (data.get("meta") or {}) if isinstance(data, dict) else {}
+        meta = meta if isinstance(meta, dict) else {}
+        family, options = canonical_family(meta)
         return CheckSource(p, fmt, gains, _family_law(family, options), family, dict(meta))
     from nsi_jax import robot_formats
 
-    rsg = robot_formats.read(p, fmt)
+    rsg = robot_formats.read(p, fmt, robot)
     return CheckSource(
         p,
         fmt,
@@ -117,6 +117,16 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
         rsg.family,
         read_provenance_line(text),
     )
+
+
+def canonical_family(meta: Mapping[str, Any]) -> tuple[str | None, dict[str, Any]]:
+    """The robot-side family a canonical file's gains are in: ``meta.robot_side`` (written by
+    ``nsi-jax import``) or ``meta.family`` / ``meta.family_options`` (``tune --family``);
+    (None, {}) for gains of nsi_jax's own law."""
+    side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else {}
+    family = side.get("family") or meta.get("family")
+    options = side.get("options") or meta.get("family_options") or {}
+    return family, dict(options)
 
 
 def _family_law(family: str | None, options: Mapping[str, Any]) -> ControllerConfig:
@@ -386,3 +396,16 @@ def margins_text(m: Mapping[str, Any]) -> str:
         f"{plus(m['extra_delay_at_search_limit'])}\n"
         f"  payload      : {m['payload_kg']:.2f} kg{plus(m['payload_at_search_limit'])}"
     )
+
+
+def record_margins(src: CheckSource, robot: Robot, m: Mapping[str, Any]) -> None:
+    """Rewrite the canonical file of ``src`` with ``meta.margins = m`` (atomic: the file is
+    either the old one or the new one; gains and the rest of ``meta`` unchanged)."""
+    from nsi_jax.gains_io import save_gains
+    from nsi_jax.report import _jsonable
+
+    if src.fmt != "canonical":
+        raise ConfigError("--record: only a canonical gains file can hold the margins")
+    meta = dict(src.provenance)
+    meta["margins"] = json.loads(json.dumps(_jsonable(dict(m))))
+    save_gains(src.path, src.gains, robot, overwrite=True, meta=meta)

@@ -23,6 +23,8 @@ from pathlib import Path
 from nsi_jax import cli as base
 
 OUTPUTS = ("gains.yaml", "metrics.json", "loss.png", "before_after.png")
+# nsi_jax.families.FAMILIES, spelled out so that argument checks run before jax is imported
+FAMILIES = ("franka_ros2", "crisp", "cartesian_impedance_controller")
 
 
 def add_tune(sub) -> None:
@@ -45,6 +47,12 @@ def add_tune(sub) -> None:
     s.add_argument("--duration", type=float, default=None, help="episode length [s] (spec's)")
     s.add_argument("--seed", type=int, default=0, help="minibatch seed (0; held-out: +1000003)")
     s.add_argument("--param", default="diagonal", help="diagonal | full")
+    s.add_argument(
+        "--family",
+        default=None,
+        help="tune within a robot-side controller's parameters, simulated with its law: "
+        "franka_ros2 | crisp | cartesian_impedance_controller (default: nsi_jax's own law)",
+    )
     s.add_argument(
         "--freeze",
         default="",
@@ -76,6 +84,11 @@ def _check_args(args) -> None:
         raise ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
     if args.param not in ("diagonal", "full"):
         raise ConfigError(f"--param: 'diagonal' or 'full', got {args.param!r}")
+    family = getattr(args, "family", None)
+    if family is not None and family not in FAMILIES:
+        raise ConfigError(f"--family: unknown {family!r}; choose one of {list(FAMILIES)}")
+    if family is not None and args.param != "diagonal":
+        raise ConfigError(f"--param: --family {family} holds diagonal gains; use --param diagonal")
     if args.mode not in ("reverse", "forward"):
         raise ConfigError(f"--mode: 'reverse' or 'forward', got {args.mode!r}")
     try:
@@ -132,11 +145,24 @@ def _tune(args: argparse.Namespace) -> int:
         except (ConfigError, yaml.YAMLError, AttributeError) as e:
             raise ConfigError(f"--objective: {e}") from e
     frozen = tuple(g.strip() for g in args.freeze.split(",") if g.strip())
+    family = getattr(args, "family", None)
     try:
-        param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen)
+        param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen, family=family)
     except ConfigError as e:
         raise ConfigError(f"--param/--freeze: {e}") from e
-    start = base.load_gains_arg(args, robot)
+    config, family_options = None, None
+    if family is not None:
+        from nsi_jax import families
+
+        family_options = families.resolve_options(family)
+        config = families.family_config(family, family_options)
+    if family is not None and args.gains is None:
+        start = families.family_default_gains(family, robot)[0]
+    else:
+        start = base.load_gains_arg(args, robot)
+    if family is not None:
+        for issue in families.family_gains_check(family, start):
+            print(f"nsi-jax: warning: --gains: {issue}; projected onto {family}", file=sys.stderr)
     try:
         theta0 = param.init_theta(start)
     except ConfigError as e:
@@ -150,7 +176,7 @@ def _tune(args: argparse.Namespace) -> int:
         seed=args.seed,
         mode=args.mode,
     )
-    problem = obj.make_problem(robot, param, spec, objective, risk=args.risk)
+    problem = obj.make_problem(robot, param, spec, objective, config=config, risk=args.risk)
     tuner = Tuner(problem, settings)
     state = tuner.initial_state(theta0)
     ckpt = out / CHECKPOINT
@@ -163,7 +189,8 @@ def _tune(args: argparse.Namespace) -> int:
 
     print(
         f"nsi-jax tune: robot={robot.name} param={args.param} ({param.num_params()} free) "
-        f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
+        + (f"family={family} " if family is not None else "")
+        + f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
         f"heldout={settings.heldout} horizon={spec.timing.duration_s:g} s "
         f"devices={len(jax.devices())} cache={cache_root or 'off'}"
         + (f" resuming at step {state.step}" if args.resume else ""),
@@ -208,6 +235,7 @@ def _tune(args: argparse.Namespace) -> int:
         "heldout_seed": settings.heldout_seed,
         "settings": settings.to_dict(),
         "parameterization": {"kind": param.kind, "freeze": sorted(param.freeze)},
+        **({"family": family, "family_options": family_options} if family is not None else {}),
         "risk": args.risk,
         "best_step": state.best_step,
         "spec": spec.to_dict(),
@@ -288,6 +316,12 @@ def add_check(sub) -> None:
     s.add_argument("--max-payload-kg", type=float, default=5.0, help="payload search [kg] (5)")
     s.add_argument("--no-margins", action="store_true", help="skip the robustness margins")
     s.add_argument("--json", default=None, help="also write the results to this JSON file")
+    s.add_argument(
+        "--record",
+        action="store_true",
+        help="store the margins in the canonical file's meta.margins (atomic rewrite; "
+        "`nsi-jax export` then prints them in the robot file's header)",
+    )
     s.add_argument("--no-cache", action="store_true", help="no caches (trace, compile anew)")
     s.set_defaults(func=_check)
 
@@ -310,6 +344,10 @@ def _check(args: argparse.Namespace) -> int:
     )
     if args.json is not None and Path(args.json).expanduser().exists():
         raise ConfigError(f"--json: '{args.json}' exists; choose a new file")
+    if args.record and (args.format != "canonical" or args.no_margins):
+        raise ConfigError(
+            "--record: needs a canonical gains file and the margins (no --no-margins)"
+        )
     t0 = time.perf_counter()
     base.setup_compilation_cache(not args.no_cache)
     robot = base._load_robot(args.robot)
@@ -343,6 +381,9 @@ def _check(args: argparse.Namespace) -> int:
         m = chk.margins(robot, src, ho, settings)
         print(chk.margins_text(m))
         doc["margins"] = m
+        if args.record:
+            chk.record_margins(src, robot, m)
+            print(f"recorded the margins in {src.path} (meta.margins)")
     if args.json is not None:
         from nsi_jax.gains_io import _write_text_atomic
         from nsi_jax.report import _jsonable
