@@ -543,3 +543,90 @@ def test_gains_check_messages():
         other = dataclasses.replace(prop, D_null=prop.D_null.at[0, 0].set(9.0))
     assert fam.family_gains_check("crisp", prop) == []
     assert any("proportional" in s for s in fam.family_gains_check("crisp", other))
+
+
+# ---- tuning within a family (tuning.params, nsi-jax tune --family) -----------------------------
+
+
+@pytest.mark.parametrize(
+    ("family", "count"),
+    [("franka_ros2", 3), ("crisp", 14), ("cartesian_impedance_controller", 14)],
+)
+def test_family_parameterization(family, count):
+    """θ holds exactly the family's numbers; every θ maps to gains the family represents
+    exactly (family_gains_check empty), the defaults round-trip, gradients reach every entry."""
+    from tuning.params import Parameterization
+
+    with jax.enable_x64(True):
+        robot = get_robot("panda", "float64")
+        p = Parameterization.for_robot(robot, family=family)
+        assert p.num_params() == count
+        g0, _ = fam.family_default_gains(family, robot)
+        theta = p.init_theta(g0)
+        g = p.to_gains(theta)
+        # defaults strictly inside the bounds round-trip to rounding; cic's factor 1 sits on its
+        # bound [0, 1] and is moved inside by INIT_MARGIN of the log range (ratio > 0.998)
+        np.testing.assert_allclose(np.asarray(g.K_task), np.asarray(g0.K_task), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(g.D_task), np.asarray(g0.D_task), rtol=2e-3)
+        rng = np.random.default_rng(5)
+        for _ in range(5):
+            vec = jnp.asarray(rng.normal(0.0, 3.0, count))
+            gr = p.to_gains(p.unflatten(vec, theta))
+            assert fam.family_gains_check(family, gr) == [], family
+            if family == "cartesian_impedance_controller":
+                assert np.all(np.asarray(gr.D_task) <= 1.0)
+
+        def total(v):
+            gg = p.to_gains(p.unflatten(v, theta))
+            return jnp.sum(gg.K_task) + jnp.sum(gg.K_null) + jnp.sum(gg.D_task) + jnp.sum(gg.D_null)
+
+        grad = np.asarray(jax.grad(total)(p.flatten(theta)))
+        assert np.all(np.isfinite(grad)) and np.all(grad != 0.0)
+
+
+def test_family_parameterization_errors():
+    from tuning.params import Parameterization
+
+    panda = get_robot("panda")
+    with pytest.raises(ConfigError, match="^family:"):
+        Parameterization.for_robot(panda, family="franka")
+    with pytest.raises(ConfigError, match="^kind:"):
+        Parameterization.for_robot(panda, kind="full", family="crisp")
+    with pytest.raises(ConfigError, match="^task_damping:"):
+        Parameterization(n=7, family="crisp")  # inertia-aware damping: not a family's
+    with pytest.raises(ConfigError, match="^damping_ratio:"):
+        Parameterization(
+            n=7, family="cartesian_impedance_controller", task_damping="unit_mass",
+            null_damping="unit_mass", damping_ratio=(0.3, 2.0),
+        )  # fmt: skip
+    # gains a family cannot hold: projected (clip) or refused
+    p = Parameterization.for_robot(panda, family="franka_ros2")
+    per_axis = Gains.diagonal(7, [300.0, 400.0, 500.0], 20.0, 10.0, 1.0, 1.0, "unit_mass",
+                              "unit_mass")  # fmt: skip
+    with pytest.raises(ConfigError, match="^gains: family 'franka_ros2' cannot hold"):
+        p.init_theta(per_axis, clip=False)
+    g = p.to_gains(p.init_theta(per_axis))
+    assert np.allclose(np.diag(np.asarray(g.K_task))[:3], 400.0, rtol=1e-5)
+
+
+def test_tune_family_names_match():
+    from tuning import cli
+
+    assert cli.FAMILIES == fam.FAMILIES
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--family", "franka"], "--family"),
+        (["--family", "crisp", "--param", "full"], "--param"),
+    ],
+)
+def test_tune_family_bad_input(tmp_path, capsys, extra, field):
+    from tuning.cli import main
+
+    out = tmp_path / "out"
+    code = main(["tune", "--out", str(out), "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and field in err, err
+    assert not out.exists()

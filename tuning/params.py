@@ -38,6 +38,17 @@ Parameterizations (``kind``):
   units). Every SPD K_null and every block pair K_t, K_r in bounds is reachable; a coupling with
   ``‖C‖_F ≥ c_max`` is scaled back by :meth:`Parameterization.init_theta`.
 
+Robot-side families (``family``, with kind "diagonal"): θ restricted to what the robot-side
+controller's gain file holds, damping as factors on 2√K ("unit_mass"), so that the tuned gains
+export without conversion and are simulated with ``nsi_jax.families.family_config``:
+
+* ``"franka_ros2"``: one translational, one rotational and one null-space stiffness (3 numbers);
+  damping fixed at 2√K (``task_damping`` and ``null_damping`` are empty groups).
+* ``"crisp"``: per-axis stiffness (6), per-axis damping factors (6), one null-space stiffness
+  and one null-space damping factor (14 numbers; crisp writes the damping as absolute values).
+* ``"cartesian_impedance_controller"``: the same 14 numbers, damping factors within the
+  package's parameter bounds [0, 1] (the upper ratio bound is capped at 1).
+
 Freezing: groups named in ``freeze`` go through ``jax.lax.stop_gradient`` inside
 :meth:`Parameterization.to_gains`, so they keep the value of θ (normally from ``init_theta``) and
 their gradient is exactly zero; Adam then leaves them exactly unchanged (zero moments, zero
@@ -128,6 +139,7 @@ class Parameterization:
     null_damping: str = "inertia"
     max_coupling: float = 0.5
     floor_fraction: float = 1e-3
+    family: str | None = None
 
     def __post_init__(self):
         if not (isinstance(self.n, int) and self.n >= 1):
@@ -163,6 +175,32 @@ class Parameterization:
         c = self.max_coupling
         if not (isinstance(c, Real) and 0.0 <= c < 1.0):
             raise ConfigError(f"max_coupling: must be in [0, 1), got {c!r}")
+        if self.family is not None:
+            from nsi_jax.families import FAMILIES
+
+            if self.family not in FAMILIES:
+                raise ConfigError(
+                    f"family: unknown robot-side controller {self.family!r}; choose one of "
+                    f"{FAMILIES}"
+                )
+            if self.kind != "diagonal":
+                raise ConfigError(
+                    f"kind: family {self.family!r} holds diagonal gains; use kind='diagonal'"
+                )
+            for field in ("task_damping", "null_damping"):
+                if getattr(self, field) != "unit_mass":
+                    raise ConfigError(
+                        f"{field}: family {self.family!r} damps with factors on 2√K; use "
+                        f"{field}='unit_mass'"
+                    )
+            if self.family == "cartesian_impedance_controller":
+                for field in ("damping_ratio", "null_damping_ratio"):
+                    hi = getattr(self, field)[1]
+                    if hi > 1.0:
+                        raise ConfigError(
+                            f"{field}: cartesian_impedance_controller bounds its damping "
+                            f"factors to [0, 1]; got high {hi:g} (for_robot caps it)"
+                        )
 
     @staticmethod
     def for_robot(
@@ -175,12 +213,20 @@ class Parameterization:
         null_damping: str = "inertia",
         max_coupling: float = 0.5,
         floor_fraction: float = 1e-3,
+        family: str | None = None,
     ) -> Parameterization:
         """The parameterization of ``robot``'s gains within ``robot.gain_bounds``.
 
         Missing bound keys use :data:`DEFAULT_BOUNDS`. Raises ConfigError naming the field.
+        With ``family``, the damping modes are "unit_mass" (the family's factors on 2√K) and,
+        for cartesian_impedance_controller, the ratio bounds are capped at 1.
         """
         b = {**DEFAULT_BOUNDS, **dict(robot.gain_bounds)}
+        if family is not None:
+            task_damping = null_damping = "unit_mass"
+            if family == "cartesian_impedance_controller":
+                damping_ratio = _capped(damping_ratio, 1.0)
+                null_damping_ratio = _capped(null_damping_ratio, 1.0)
         return Parameterization(
             n=int(robot.n),
             kind=kind,
@@ -194,6 +240,7 @@ class Parameterization:
             null_damping=null_damping,
             max_coupling=max_coupling,
             floor_fraction=floor_fraction,
+            family=family,
         )
 
     # ---- static structure -------------------------------------------------------------------
@@ -239,6 +286,14 @@ class Parameterization:
         logits of the bounded map, rotations the upper-triangle entries of the skew generator.
         """
         n = self.n
+        if self.family == "franka_ros2":
+            task = {"translational": (1,), "rotational": (1,)}
+            return {"task_stiffness": task, "task_damping": (0,), "null_stiffness": (1,),
+                    "null_damping": (0,)}  # fmt: skip
+        if self.family is not None:  # crisp, cartesian_impedance_controller
+            task = {"translational": (3,), "rotational": (3,)}
+            return {"task_stiffness": task, "task_damping": (6,), "null_stiffness": (1,),
+                    "null_damping": (1,)}  # fmt: skip
         if self.kind == "diagonal":
             task = {"translational": (3,), "rotational": (3,)}
             null: Any = (n,)
@@ -281,10 +336,11 @@ class Parameterization:
         b = self.bounds
         ts, ns = theta["task_stiffness"], theta["null_stiffness"]
         if self.kind == "diagonal":
-            k_t = _bounded(ts["translational"], *b["translational"])
-            k_r = _bounded(ts["rotational"], *b["rotational"])
+            # families: scalars broadcast to their axes / joints (shapes())
+            k_t = jnp.broadcast_to(_bounded(ts["translational"], *b["translational"]), (3,))
+            k_r = jnp.broadcast_to(_bounded(ts["rotational"], *b["rotational"]), (3,))
             K_task = jnp.diag(jnp.concatenate([k_t, k_r]))
-            K_null = jnp.diag(_bounded(ns, *b["nullspace"]))
+            K_null = jnp.diag(jnp.broadcast_to(_bounded(ns, *b["nullspace"]), (self.n,)))
         else:
             K_task = self._full_task(ts)
             K_null = _eig_matrix(
@@ -292,9 +348,9 @@ class Parameterization:
             )
         return Gains(
             K_task=K_task,
-            D_task=_bounded(theta["task_damping"], *b["damping_ratio"]),
+            D_task=_ratios(theta["task_damping"], b["damping_ratio"], 6, K_task.dtype),
             K_null=K_null,
-            D_null=_bounded(theta["null_damping"], *b["null_damping_ratio"]),
+            D_null=_ratios(theta["null_damping"], b["null_damping_ratio"], self.n, K_task.dtype),
             task_damping=self.task_damping,
             null_damping=self.null_damping,
         )
@@ -357,6 +413,8 @@ class Parameterization:
         K_null = np.asarray(gains.K_null, np.float64)
         K_task, K_null = 0.5 * (K_task + K_task.T), 0.5 * (K_null + K_null.T)
         b = self.bounds
+        if self.family is not None:
+            return self._family_theta(gains, K_task, K_null, clip, dtype)
         if self.kind == "diagonal":
             for name, K in (("K_task", K_task), ("K_null", K_null)):
                 off = np.abs(K - np.diag(np.diag(K))).max()
@@ -387,6 +445,48 @@ class Parameterization:
             "null_damping": _unbounded(
                 np.asarray(gains.D_null, np.float64), *b["null_damping_ratio"], "D_null", clip
             ),
+        }
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), theta)
+
+    def _family_theta(self, gains: Gains, K_task, K_null, clip: bool, dtype) -> Theta:
+        """θ of a family parameterization: gains the family cannot hold exactly (per
+        ``nsi_jax.families.family_gains_check``) raise with ``clip=False`` and are otherwise
+        projected onto it (the mean over the axes / joints that share one number)."""
+        from nsi_jax.families import family_gains_check
+
+        issues = family_gains_check(self.family, gains)
+        if issues and not clip:
+            raise ConfigError(
+                f"gains: family {self.family!r} cannot hold them: {'; '.join(issues)}; "
+                "pass clip=True to project them onto the family's parameters"
+            )
+        b = self.bounds
+        d = np.diag(K_task)
+        zt = np.asarray(gains.D_task, np.float64)
+        zn = np.asarray(gains.D_null, np.float64)
+        kn = np.array([np.diag(K_null).mean()])
+        null_stiffness = _unbounded(kn, *b["nullspace"], "K_null", clip)
+        if self.family == "franka_ros2":
+            kt, kr = d[:3].mean()[None], d[3:].mean()[None]
+            task = {
+                "translational": _unbounded(kt, *b["translational"], "K_task[:3]", clip),
+                "rotational": _unbounded(kr, *b["rotational"], "K_task[3:]", clip),
+            }
+            task_damping, null_damping = np.zeros(0), np.zeros(0)
+        else:
+            task = {
+                "translational": _unbounded(d[:3], *b["translational"], "K_task[:3]", clip),
+                "rotational": _unbounded(d[3:], *b["rotational"], "K_task[3:]", clip),
+            }
+            task_damping = _unbounded(zt, *b["damping_ratio"], "D_task", clip)
+            null_damping = _unbounded(
+                np.array([zn.mean()]), *b["null_damping_ratio"], "D_null", clip
+            )
+        theta = {
+            "task_stiffness": task,
+            "task_damping": task_damping,
+            "null_stiffness": null_stiffness,
+            "null_damping": null_damping,
         }
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), theta)
 
@@ -468,6 +568,19 @@ def _unbounded(
     s = (np.log(np.maximum(value, 1e-300)) - math.log(low)) / span
     s = np.clip(s, INIT_MARGIN, 1.0 - INIT_MARGIN)
     return np.log(s) - np.log1p(-s)
+
+
+def _ratios(theta: jax.Array, bounds: tuple[float, float], k: int, dtype) -> jax.Array:
+    """Damping ratios (k,) from θ (k,), a scalar θ (1,) broadcast, or an empty θ (0,): the
+    fixed ratio 1 (damping 2√K, franka_ros2)."""
+    if theta.shape == (0,):
+        return jnp.ones((k,), dtype)
+    return jnp.broadcast_to(_bounded(theta, *bounds), (k,))
+
+
+def _capped(pair: tuple[float, float], high: float) -> tuple[float, float]:
+    lo, hi = pair
+    return (min(lo, high), min(hi, high))
 
 
 def _rotation(v: jax.Array, k: int) -> jax.Array:
