@@ -219,3 +219,9 @@ def test_check_record_stores_the_margins(panda, recorded_file, tmp_path, capsys,
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # --record needs a canonical file and the margins
     assert main(["check", str(path), "--record", "--no-margins"]) == 2
+    # the export's header carries them
+    exported = tmp_path / "franka.yaml"
+    assert main(["export", str(path), "--format", "franka_ros2", "-o", str(exported)]) == 0
+    header = exported.read_text()
+    assert "# robustness margins (nsi-jax check" in header
+    assert f"extra delay: {margins['extra_delay_steps']} steps" in header

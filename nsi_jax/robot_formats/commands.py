@@ -47,6 +47,25 @@ def _read_canonical(path: Path) -> dict:
     return dict(data)
 
 
+def margin_lines(margins) -> list[str]:
+    """Header lines for the robustness margins ``nsi-jax check --record`` stored in the
+    canonical file's ``meta.margins`` (none if absent)."""
+    if not isinstance(margins, Mapping):
+        return []
+    lim = margins.get("peak_limit_mm")
+    crit = f"peak position error <= {lim:g} mm, no divergence" if lim is not None else ""
+    if not margins.get("nominal_passes", False):
+        return [f"robustness margins (nsi-jax check): FAIL at nominal conditions ({crit})"]
+    limit = lambda flag: " (= search limit)" if flag else ""  # noqa: E731
+    return [
+        f"robustness margins (nsi-jax check, {margins.get('episodes')} held-out episodes, {crit}):",
+        f"  extra delay: {margins.get('extra_delay_steps')} steps = "
+        f"{margins.get('extra_delay_ms'):g} ms{limit(margins.get('extra_delay_at_search_limit'))}",
+        f"  payload: {margins.get('payload_kg'):.2f} kg"
+        f"{limit(margins.get('payload_at_search_limit'))}",
+    ]
+
+
 def run_export(args: argparse.Namespace, load_robot) -> int:
     """``nsi-jax export GAINS --format F -o FILE``; ``load_robot(name)`` is the CLI's cached
     loader (errors name --robot)."""
@@ -110,6 +129,7 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
         notes=notes,
         metrics=heldout,
     )
+    header += margin_lines(meta.get("margins"))
     if provenance:  # one JSON line (nsi-jax check re-simulates the tune's held-out set from it)
         header.append(PROVENANCE_KEY + json.dumps(provenance, sort_keys=True, default=str))
     changes = write(
