@@ -310,9 +310,7 @@ def load_robot(
     vel_src = ("robot.yaml",) * n
     if vel is None:
         vel = np.full(n, np.inf)
-        vel_src = (
-            "none (MJCF has no velocity limits; add velocity_limits_rad_s to robot.yaml)",
-        ) * n
+        vel_src = ("none",) * n  # MJCF has no velocity limits
     qlim = np.where(mj.jnt_limited[:, None].astype(bool), mj.jnt_range, np.array([-np.inf, np.inf]))
     bounds = {k: tuple(float(x) for x in v) for k, v in (meta.get("gain_bounds") or {}).items()}
     report = LoadReport(

@@ -21,6 +21,14 @@ def _num(x: float) -> str:
     return "inf" if math.isinf(x) else f"{x:g}"
 
 
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory when it is below it."""
+    try:
+        return str(Path(path).relative_to(Path.cwd()))
+    except ValueError:
+        return path
+
+
 def format_report(robot: Robot) -> str:
     """Multi-line, human-readable report of how ``robot``'s plant was built."""
     rep = robot.report
@@ -28,22 +36,28 @@ def format_report(robot: Robot) -> str:
         return f"{robot!r} (no load report)"
     kind, name = rep.ee
     off = ", ".join(f"{x:g}" for x in rep.ee_offset_m)
+    on = f" on body {rep.ee_body!r}" if kind == "site" else ""
     lines = [
-        f"robot      {robot.name}  ({rep.source})",
-        f"arm        n = {robot.n} joints (r = {robot.r}), chain to {kind} {name!r} on body "
-        f"{rep.ee_body!r}",
+        f"robot      {robot.name}  ({_shown(rep.source)})",
+        f"arm        n = {robot.n} joints (r = {robot.r}), chain to {kind} {name!r}{on}",
         f"ee frame   site {rep.ee_site!r} (offset [{off}] m in the {kind} frame)",
         f"q0         [{', '.join(f'{x:.4g}' for x in robot.q0)}]  from {rep.q0_source}",
-        "joints     name                 type    range                 torque [Nm|N]  from"
+        "joints     name             type    range               torque  from"
         "                              velocity  from",
     ]
     for i, jn in enumerate(rep.arm_joints):
         lo, hi = robot.q_limits[i]
         rng = "continuous" if math.isinf(lo) and math.isinf(hi) else f"[{lo:.4g}, {hi:.4g}]"
         lines.append(
-            f"           {jn:<20} {rep.joint_types[i]:<7} {rng:<21} "
-            f"{_num(rep.torque_limits_Nm[i]):>13}  {rep.torque_limit_sources[i]:<33} "
+            f"           {jn:<16} {rep.joint_types[i]:<7} {rng:<19} "
+            f"{_num(rep.torque_limits_Nm[i]):>6}  {rep.torque_limit_sources[i]:<33} "
             f"{_num(rep.velocity_limits_rad_s[i]):>8}  {rep.velocity_limit_sources[i]}"
+        )
+    lines.append("           (torque in Nm, or N for slide joints; velocity in rad/s or m/s)")
+    if "none" in rep.velocity_limit_sources:
+        lines.append(
+            "           no velocity limits in the MJCF: add velocity_limits_rad_s to robot.yaml "
+            "(nsi-jax robot init --velocity-limits ...)"
         )
     held = ", ".join(f"{n}={'/'.join(f'{v:.4g}' for v in vals)}" for n, vals in rep.held_joints)
     lines.append(f"held       {held or 'none'}" + (f"  (from {rep.held_from})" if held else ""))
@@ -53,7 +67,7 @@ def format_report(robot: Robot) -> str:
             fr = f"forcerange [{a.forcerange[0]:g}, {a.forcerange[1]:g}]" if a.forcerange else ""
             cr = f"ctrlrange [{a.ctrlrange[0]:g}, {a.ctrlrange[1]:g}]" if a.ctrlrange else ""
             extra = ", ".join(x for x in (f"gear {a.gear:g}", fr, cr) if x)
-            lines.append(f"           {a.name:<20} {a.kind:<8} on {a.target}  ({extra})")
+            lines.append(f"           {a.name:<16} {a.kind:<8} on {a.target}  ({extra})")
     else:
         lines.append("actuators  none in the model")
     if rep.contacts_kept:

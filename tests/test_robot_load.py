@@ -224,6 +224,39 @@ def test_joints_override_holds_the_rest():
     assert name == "joint_7" and value == pytest.approx((1.57079633,))
 
 
+# --------------------------------------------------------------------------- closed loop
+
+CLOSED_LOOP_EPISODES = 16  # one compiled program per fixture; the README quotes 256 via the CLI
+# 4 s: pushes end by 1.2 s; the slowest default-gain recovery seen on these fixtures decays by
+# ~0.7 per 0.2 s from a ~30 mm peak, i.e. under 1 mm ~2 s after the push.
+CLOSED_LOOP_SPEC = dict(duration_s=4.0, settle_band_m=1e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["panda_hand", "gen3"])
+def test_pushed_episodes_converge_back_below_1mm(case):
+    """Default gains bring pushed episodes back inside 1 mm. ~25 s of CPU per fixture (one
+    program compile each), so the suite runs the two structurally different plants; panda_arm
+    (the same arm without the welded hand, its M, J, g checked above) runs via the CLI for the
+    README figures."""
+    from nsi_jax import engine
+    from nsi_jax.episodes import EpisodeSpec, TimingSpec
+
+    r = _robot(case)
+    spec = EpisodeSpec(
+        timing=TimingSpec(duration_s=CLOSED_LOOP_SPEC["duration_s"]),
+        settle_band_m=CLOSED_LOOP_SPEC["settle_band_m"],
+    )
+    res = engine.simulate(
+        r, nsi_jax.Gains.default(r), spec, jax.random.key(0), CLOSED_LOOP_EPISODES, chunk_size=16
+    )
+    m = res.metrics
+    assert not np.any(m.diverged)
+    assert np.median(m.peak_pos_m) > 5e-3  # the pushes did move the end-effector [m]
+    assert np.all(m.settled)  # back inside the 1 mm band and stayed there
+    assert np.max(res.envelope[:, -1, 0]) < 1e-3  # last 10 ms window, |e_p| [m]
+
+
 # --------------------------------------------------------------------------- bad models
 
 
@@ -325,6 +358,33 @@ def test_equality_coupling_arm_to_held_part(tmp_path):
         ),
     )
     with pytest.raises(RobotModelError, match=r"equality constraint 'bad'.*couples the arm"):
+        nsi_jax.load_robot(p, ee="hand")
+
+
+def test_free_joint_off_the_chain_is_held(tmp_path):
+    box = (
+        '<body name="box" pos="1 0 0.5"><freejoint name="box_free"/>'
+        '<geom type="box" size=".05 .05 .05"/></body>'
+    )
+
+    def edit(s):
+        s = s.replace('<geom name="floor"', box + '\n    <geom name="floor"')
+        return s.replace('qpos="0 0.26179939', 'qpos="1 0 0.5 1 0 0 0 0 0.26179939')
+
+    r = nsi_jax.load_robot(_write_variant(tmp_path, GEN3, edit), ee="pinch_site")
+    assert r.n == 7 and dict(r.report.held_joints)["box_free"] == (1, 0, 0.5, 1, 0, 0, 0)
+    assert any("free joint 'box_free'" in w for w in r.report.warnings)
+
+
+def test_tendon_coupling_arm_and_held_joints(tmp_path):
+    bad = (
+        '<fixed name="spring" stiffness="10"><joint joint="joint7" coef="1"/>'
+        '<joint joint="finger_joint1" coef="1"/></fixed>'
+    )
+    p = _write_variant(tmp_path, HAND, lambda s: s.replace("</tendon>", bad + "\n  </tendon>"))
+    with pytest.raises(
+        RobotModelError, match=r"tendon 'spring' couples arm joints to held.*remove it"
+    ):
         nsi_jax.load_robot(p, ee="hand")
 
 
