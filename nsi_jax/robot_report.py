@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 
 import yaml
@@ -120,7 +121,7 @@ def robot_metadata(robot: Robot, yaml_path: Path, name: str | None = None) -> di
         meta["velocity_limits_rad_s"] = [float(x) for x in robot.velocity_limits]
     if robot.gain_bounds:
         meta["gain_bounds"] = {k: list(v) for k, v in robot.gain_bounds.items()}
-    sources = sorted(set(rep.torque_limit_sources))
+    sources = sorted({re.sub(r"'[^']*' ", "", src) for src in rep.torque_limit_sources})
     meta["sources"] = [
         f"written by nsi-jax robot init from {Path(robot.path).name}",
         f"q0_rad from {rep.q0_source}; torque limits from {', '.join(sources)}",
