@@ -12,6 +12,7 @@ Every check of the plant is against MuJoCo C on the ORIGINAL file, compiled here
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 from pathlib import Path
@@ -342,6 +343,16 @@ def test_missing_mesh_then_drop(tmp_path):
     np.testing.assert_allclose(d1.qfrc_bias, d0.qfrc_bias, atol=TOL)
 
 
+def test_dropped_meshes_warn_about_bodies_without_inertial(tmp_path):
+    text = HAND.read_text()
+    link7 = re.search(r'(<body name="link7".*?\n)(\s*<inertial [^>]*/>\n)', text, flags=re.S)
+    p = tmp_path / HAND.name
+    p.write_text(text.replace(link7.group(0), link7.group(1)))  # link7 without <inertial>
+    r = nsi_jax.load_robot(p, ee="hand", meshes="drop")
+    (w,) = r.report.warnings
+    assert w.startswith("body 'link7' has no <inertial> and lost 2 mesh geom(s)")
+
+
 def test_joint_list_not_a_chain():
     joints = [f"joint{i}" for i in range(1, 7)] + ["finger_joint1"]
     with pytest.raises(RobotModelError, match=r"'finger_joint1' is not on the chain.*not a chain"):
@@ -429,6 +440,32 @@ def test_init_writes_a_reloadable_robot_yaml(tmp_path, capsys):
     assert cli.main(argv) == 2  # exists: refused without --force
     assert "--force" in capsys.readouterr().err
     assert cli.main([*argv, "--force"]) == 0
+
+
+@pytest.fixture
+def _test_cache(monkeypatch):
+    """The CLI's compilation cache = the test suite's (as in test_cli)."""
+    from conftest import ROOT
+
+    monkeypatch.setenv(
+        cli.CACHE_ENV, os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
+    )
+
+
+@pytest.mark.usefixtures("_test_cache")
+def test_simulate_and_tune_load_with_the_robot_options(tmp_path, capsys):
+    """The options reach load_robot: a wrong --ee / --joints fails there, before any compile."""
+    from tuning.cli import main as tuning_main
+
+    sim = ["simulate", "--robot", str(HAND), "--episodes", "2", "--out", str(tmp_path / "s")]
+    assert cli.main([*sim, "--ee", "nope"]) == 2
+    assert "--robot: site 'nope' not in model" in capsys.readouterr().err
+    assert cli.main([*sim, "--ee", "hand", "--joints", "joint1", "finger_joint1"]) == 2
+    assert "'finger_joint1' is not on the chain" in capsys.readouterr().err
+    tune = ["tune", "--robot", str(GEN3), "--out", str(tmp_path / "t")]
+    assert tuning_main([*tune, "--ee", "forearm_link"]) == 2
+    assert "has 4 joints on the chain" in capsys.readouterr().err
+    assert robot_cli.CLI_OPTIONS == {}  # reset after each command
 
 
 def test_every_robot_command_takes_ee_and_joints():
