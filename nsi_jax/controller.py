@@ -35,7 +35,7 @@ from .robot import Robot
 from .target import Target
 
 PROJECTORS = ("dynamic", "kinematic", "none")
-BASES = ("auto", "cofactor", "partitioned", "partitioned_scaled", "orthonormal")
+BASES = nullspace.BASIS_KINDS  # auto, cofactor, max_volume, partitioned[_scaled], orthonormal
 ROTATION_ERRORS = ("axis_angle", "quaternion")
 ERROR_CLIPS = ("norm", "per_axis")
 
@@ -48,8 +48,12 @@ class ControllerConfig:
       projector: null-space projector: "dynamic" (M Zᵀ(ZMZᵀ)⁻¹Z, dynamically consistent),
         "kinematic" (Zᵀ(ZZᵀ)⁻¹Z = I − J⁺J, what the Franka examples use) or "none" (τ₀ added
         unprojected). To switch null-space control off, set K_null = D_null = 0.
-      basis: null-space basis Z: "auto" (cofactor for r = 1, scaled partitioned for r ≥ 2),
-        "cofactor", "partitioned", "partitioned_scaled", "orthonormal". P does not depend on it.
+      basis: null-space basis Z (``nullspace.basis``): "auto" (cofactor for r = 1; for r ≥ 2
+        "max_volume": the partitioned basis on the column split of largest |det J_m|,
+        scale-free, fading only near kinematic singularities), "cofactor", "max_volume",
+        "partitioned" / "partitioned_scaled" (fixed split, last r columns redundant: they fade
+        or blow up where that J_m is singular, also at regular postures), "orthonormal".
+        P does not depend on it except through the projector_eps fade.
       feedforward: add ``Λ ẍ_d + μ ẋ_d`` (trajectory tracking); costs a J̇ pass and two RNE passes.
       rotation_error: "axis_angle" (log map, default) or "quaternion" (Franka's vector part).
       gravity_compensation: add g (a real Franka adds g itself; exported gains never include g).

@@ -13,6 +13,18 @@ Bases ``Z`` have shape ``(r, n)``; their rows span the right null space of the t
   (the seed prints ``J_m⁻¹``; the transpose is required).
 * :func:`basis_partitioned_scaled`: ``Z̄ = det(J_m)·Z``, inverse-free (adjugate / Cramer form,
   each row is the cofactor vector of an m×(m+1) sub-Jacobian), finite at singular ``J_m``.
+  Both partitioned bases use a FIXED column split (default: the last r columns redundant),
+  so they degenerate where that J_m is singular even when J has full rank (an algorithmic
+  singularity: on panda_rail, P from the scaled one was 81 % off Khatib's at a posture with
+  σ_min(J) = 0.2). Kept as explicit options.
+* :func:`basis_max_volume` (any r ≥ 1; the "auto" basis for r ≥ 2): the partitioned basis on
+  the split of largest |det J_m| among all C(n, m) (computed from the maximal minors, no
+  LAPACK), scaled to unit size: entries ≤ 1, singular values in [1, √(1 + m r)] at every
+  full-rank J, whatever the column scales, shrinking to 0 only where all maximal minors do
+  (a kinematic singularity). The split is a pure function of J (no hysteresis: P does not
+  depend on it beyond the ε fade, ~1e-9). Some switch is unavoidable: for r = 2, n = 8 not
+  even one continuous nonvanishing null vector exists on all full-rank J (it would be a
+  section of the circle bundle SO(8) → SO(8)/SO(2), but π₁(SO(8)) = Z/2 has no Z factor).
 * :func:`basis_orthonormal`: orthonormal rows (QR or SVD of ``Jᵀ``), the test oracle.
 
 Projectors ``(n, n)``:
@@ -40,7 +52,14 @@ O(1) inertia ratio). Measured in float64 with the default ε over 200 random pos
 Panda-like magnitudes (linear ×0.3, median w = 0.7, min 0.03): median 1.8e-10, max 1.3e-7;
 orthonormal basis (ρ = O(1)): ≤ 2e-10. For r ≥ 2, in the eigenbasis y_i of Z M Zᵀ
 (eigenvalues g_i), P_ε = Σ_i ρ_i/(ρ_i + ε) · M y_iᵀ y_i / g_i with ρ_i = g_i/(tr(M)/n): each
-null-space direction fades on its own. ``eps=0`` gives the exact (undamped) formula.
+null-space direction fades on its own. With the max-volume basis (σ_min(Z) ≥ 1 at unit
+scale) ρ_min ≥ κ·d²/(d² + δ²) (κ = λ_min(M)/(tr(M)/n), d the chosen maximal minor, δ =
+:data:`DELTA_MAX_VOLUME`), so the relative fade is ≲ ε/κ at every posture with d ≫ δ,
+independent of the column scales. Measured in float64 with the defaults, controller P vs
+Khatib's at random postures with σ_min(J) > 0.1: panda_rail (r = 2, κ ≈ 0.014, d ≥ 0.04)
+max 6.5e-9 over 87 postures; panda_xyrail (r = 3, κ ≈ 0.008) max 5.2e-9 over 96 (the
+orthonormal basis: 5.1e-9 and 8.4e-9); without the rescaling (δ = 1: about Z̄ = d·Z_S,
+ρ ~ κ d²) the same split reaches 5.7e-7. ``eps=0`` gives the exact (undamped) formula.
 """
 
 from __future__ import annotations
@@ -56,10 +75,13 @@ from jax.scipy.linalg import cho_factor, cho_solve
 from . import linalg as la
 
 __all__ = [
+    "BASIS_KINDS",
     "COFACTOR_METHODS",
+    "DELTA_MAX_VOLUME",
     "EPS_PROJECTOR",
     "basis",
     "basis_cofactor",
+    "basis_max_volume",
     "basis_orthonormal",
     "basis_partitioned",
     "basis_partitioned_scaled",
@@ -78,6 +100,26 @@ of Z. For the cofactor basis ‖z‖² = det(J Jᵀ) = w² (squared Yoshikawa ma
 [linear; angular] Jacobian): the null-space projector fades to half strength at w ≈ √ε = 1e-5
 (just above the float32 rounding level of the cofactors) and deviates from the exact projector
 by about ε/w² (relative): 1e-8 at w = 0.1. Raise it to fade out earlier near singularities."""
+
+DELTA_MAX_VOLUME: float = 0.1
+"""Default δ of :func:`basis_max_volume` (the auto basis for r ≥ 2), in the units of a 6×6 minor
+of J (m³ when the six columns are revolute joints and the linear rows are in m/rad; m² per
+prismatic column). The rows are scaled by ``u/√(u² + δ²)`` (u: the largest |minor|), so Z is
+the scale-free partitioned basis wherever u ≫ δ (measured on panda_rail / panda_xyrail at
+σ_min(J) > 0.1: u ≥ 0.04) and fades with u below it. With :data:`EPS_PROJECTOR` the
+projector fades to half strength at u ≈ δ·√(ε/κ) ≈ 1e-5 (κ ~ 0.01: smallest over mean
+eigenvalue of M), as the r = 1 cofactor projector does at w ≈ 1e-5: above the float32 rounding
+level of the minors."""
+
+BASIS_KINDS: tuple[str, ...] = (
+    "auto",
+    "cofactor",
+    "max_volume",
+    "partitioned",
+    "partitioned_scaled",
+    "orthonormal",
+)
+"""Kinds accepted by :func:`basis`."""
 
 COFACTOR_METHODS: tuple[str, ...] = (
     "expansion",
@@ -422,6 +464,86 @@ def basis_partitioned_scaled(J: jax.Array, cols: tuple[int, ...] | None = None) 
     return Z_perm[:, _inverse_permutation(main + cols)]
 
 
+@functools.cache
+def _max_volume_tables(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Static tables of the scaled partitioned bases of all C(n, m) column splits.
+
+    Split k (the k-th m-subset S of the columns, lexicographic as :func:`_maximal_minors`;
+    redundant columns R = the rest, ascending): row i of ``Z̄ = det(J_S)·[−(J_S⁻¹ J_R)ᵀ, I_r]``
+    is the signed cofactor vector ``c`` (m+1,) of the sub-Jacobian ``J[:, (*S, R_i)]``
+    (Cramer's rule, as in :func:`basis_partitioned_scaled`), placed back in the original
+    columns: ``Z̄[i, S_p] = c[p]``, ``Z̄[i, R_i] = c[m] = det(J_S)``, 0 at the other redundant
+    columns.
+
+    Returns:
+      (sub-Jacobian columns (C, r, m+1), placement (C, r, n): index into c extended by one
+      trailing zero), C = C(n, m).
+    """
+    r = n - m
+    subsets = list(itertools.combinations(range(n), m))
+    columns = np.zeros((len(subsets), r, m + 1), dtype=np.int32)
+    place = np.full((len(subsets), r, n), m + 1, dtype=np.int32)
+    for k, S in enumerate(subsets):
+        R = tuple(c for c in range(n) if c not in S)
+        for i, c in enumerate(R):
+            columns[k, i] = (*S, c)
+            place[k, i, list(S)] = range(m)
+            place[k, i, c] = m
+    return columns, place
+
+
+def basis_max_volume(J: jax.Array, delta: float = DELTA_MAX_VOLUME) -> jax.Array:
+    """Partitioned basis on the column split of largest |det J_m|, scale-free (the "auto"
+    basis for r ≥ 2).
+
+    All C(n, m) maximal minors ``d_S = det(J[:, S])`` come from one polynomial Laplace
+    expansion (no LAPACK call; values only: the choice is piecewise constant, so no
+    derivative is traced through it). The split with the largest ``u = |d_S|`` is used: by
+    Cramer's rule every entry of ``X = J_S⁻¹ J_R`` is a ratio of two maximal minors, so
+    ``|X_ij| ≤ 1`` (maximal-volume property) and ``Z_S = [−Xᵀ, I_r]`` (original column order)
+    has singular values in ``[1, √(1 + m r)]`` for EVERY full-rank J, whatever the column
+    scales: unlike a fixed split (:func:`basis_partitioned`, :func:`basis_partitioned_scaled`),
+    it has no algorithmic singularities. J has full rank iff some maximal minor is nonzero
+    (Cauchy–Binet: ``Σ_S d_S² = det(J Jᵀ)``), so u > 0 exactly where J has full rank.
+
+    Computed inverse-free as ``Z = Z̄_S / √(d_S² + δ²)`` with the scaled basis
+    ``Z̄_S = d_S·Z_S`` (= :func:`basis_partitioned_scaled` on that split: r cofactor vectors
+    of m×(m+1) sub-Jacobians, whose compact custom derivative is what reverse mode sees), so
+    ``Z = Z_S·d_S/√(d_S² + δ²)``: ±the unit-scale basis where u ≫ δ, shrinking to 0 with u near
+    a kinematic singularity (exactly 0 when all minors are 0). Z is a polynomial in J divided
+    by ``√(d_S² + δ²) ≥ δ``: finite, with finite derivatives, at every J (singular included).
+
+    The split is a pure function of J (argmax, ties to the first split in lexicographic
+    order), not hysteretic: it can switch between two steps of a rollout. Projectors do not
+    depend on the basis except through the ε fade, so a switch changes P₃ by at most the
+    fade, ~1e-9 relative at regular postures (module docstring), and derivatives are those of
+    the split in use.
+
+    Args:
+      J: task Jacobian, shape (m, n), n ≥ m.
+      delta: static δ > 0 in the units of an m×m minor of J (default
+        :data:`DELTA_MAX_VOLUME`): where the rows start to shrink.
+
+    Returns:
+      Z of shape (r, n), dimensionless, ``J Zᵀ = 0``; (0, n) when r = 0.
+    """
+    m, n, r = _redundancy(J)
+    if r == 0:
+        return jnp.zeros((0, n), J.dtype)
+    if not delta > 0:
+        raise ValueError(f"delta must be > 0 (units of an m×m minor of J); got {delta!r}")
+    columns, place = _max_volume_tables(m, n)
+    # the split: argmax over all maximal minors, outside any derivative (piecewise constant)
+    k = jnp.argmax(jnp.abs(_maximal_minors(jax.lax.stop_gradient(J))))
+    subs = jnp.transpose(J[:, jnp.asarray(columns)[k]], (1, 0, 2))  # (r, m, m+1)
+    signs = jnp.asarray(_cofactor_signs(m + 1), J.dtype)
+    cof = signs * jax.vmap(_minors_expansion)(subs)  # (r, m+1); cof[:, m] = det(J_S)
+    cof = jnp.concatenate([cof, jnp.zeros((r, 1), J.dtype)], axis=1)
+    Z_bar = jnp.take_along_axis(cof, jnp.asarray(place)[k], axis=1)  # (r, n)
+    u = cof[0, m]
+    return Z_bar * jax.lax.rsqrt(u * u + jnp.asarray(delta * delta, J.dtype))
+
+
 def basis_orthonormal(J: jax.Array, method: str = "qr") -> jax.Array:
     """Orthonormal null-space basis (rows orthonormal, ``Z Zᵀ = I_r``): the test oracle.
 
@@ -452,9 +574,11 @@ def basis(J: jax.Array, kind: str = "auto") -> jax.Array:
 
     Args:
       J: task Jacobian, shape (m, n), n ≥ m.
-      kind: ``"auto"`` (cofactor for r = 1, partitioned-scaled for r ≥ 2, zeros for r = 0),
-        ``"cofactor"`` (r = 1 only), ``"partitioned"``, ``"partitioned_scaled"`` or
-        ``"orthonormal"``. The partitioned kinds use the last r columns as redundant.
+      kind: one of :data:`BASIS_KINDS`. ``"auto"``: zeros for r = 0, :func:`basis_cofactor`
+        for r = 1, :func:`basis_max_volume` (largest-minor column split, scale-free; no
+        algorithmic singularities) for r ≥ 2. ``"cofactor"`` (r = 1 only), ``"max_volume"``,
+        ``"partitioned"`` / ``"partitioned_scaled"`` (fixed split: the last r columns
+        redundant; singular where that J_m is) or ``"orthonormal"``.
 
     Returns:
       Z of shape (r, n).
@@ -463,19 +587,18 @@ def basis(J: jax.Array, kind: str = "auto") -> jax.Array:
     if kind == "auto":
         if r == 0:
             return jnp.zeros((0, n), J.dtype)
-        return basis_cofactor(J) if r == 1 else basis_partitioned_scaled(J)
+        return basis_cofactor(J) if r == 1 else basis_max_volume(J)
     if kind == "cofactor":
         return basis_cofactor(J)
+    if kind == "max_volume":
+        return basis_max_volume(J)
     if kind == "partitioned":
         return basis_partitioned(J)
     if kind == "partitioned_scaled":
         return basis_partitioned_scaled(J)
     if kind == "orthonormal":
         return basis_orthonormal(J)
-    raise ValueError(
-        f"unknown basis kind {kind!r}; choose 'auto', 'cofactor', 'partitioned', "
-        "'partitioned_scaled' or 'orthonormal'"
-    )
+    raise ValueError(f"unknown basis kind {kind!r}; choose one of {BASIS_KINDS}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -26,12 +26,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import ROBOT_IDS, get_robot, random_states
+from conftest import FIXTURES, ROBOT_IDS, get_robot, random_states
 from jax.test_util import check_jvp, check_vjp
 
 import nsi_jax
 from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target, nullspace
-from nsi_jax.controller import law, projector
+from nsi_jax.controller import law, project_null, projector
 
 # XLA's LLVM backend optimizations make up most of MJX's compile time on CPU (a feedforward
 # evaluation: ~47 s at the default level vs ~13 s at level 0) and buy nothing for the few
@@ -469,17 +469,11 @@ def test_projector_default_eps(robot_id):
     assert worst["ctrl_vs_auto"] < 1e-12
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limitation, not fixed yet: for r >= 2 the default basis ('auto' = "
-    "partitioned_scaled, scale det(J_m), last r columns redundant) with the absolute "
-    "projector_eps fades P at algorithmic singularities of J_m, far from kinematic ones; "
-    "needs a column choice with hysteresis (math.md) or a scale-free basis",
-)
 def test_default_projector_regular_postures_r2():
     """r = 2 (panda_rail): where J is far from singular (σ_min(J) > 0.1) the controller's
-    default projector should equal Khatib's up to the ε fade of a well-scaled basis (the
-    orthonormal one stays within 5e-9 at all 100 states); 1e-6 is generous."""
+    default projector (auto = max-volume basis) equals Khatib's up to the ε fade of a
+    well-scaled basis (the orthonormal one stays within 5e-9 at all 100 states; the old
+    default, partitioned_scaled, was 81 % off at some); 1e-6 is generous."""
     ev = evaluate("panda_rail")
     out, t = ev["out"], ev["out"]["terms"]
     bad = []
@@ -497,6 +491,163 @@ def test_default_projector_regular_postures_r2():
                 )
             )
     assert not bad, bad
+
+
+# ---- r ≥ 2: the default projector on panda_rail (r = 2) and panda_xyrail (r = 3) -----------
+# Terms from MuJoCo's C API (no MJX compile for the 9-DOF fixture, which is not in ROBOT_IDS);
+# ONE jit(vmap) per shape returns the controller's default P, P τ₀ and their gradients.
+
+R3_ID = "panda_xyrail"  # 9 DOF, r = 3
+
+
+@functools.cache
+def xyrail() -> nsi_jax.Robot:
+    return nsi_jax.load_robot(str(FIXTURES / R3_ID))
+
+
+def mj_J_M(robot: nsi_jax.Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flange Jacobian (6, n) and M (n, n) at q from MuJoCo's C API (float64)."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, robot.ee_site_id)
+    return np.vstack([jp, jr]), M
+
+
+def np_khatib(J, M):
+    """I − Jᵀ (J M⁻¹ Jᵀ)⁻¹ J M⁻¹ with explicit numpy inverses."""
+    Minv = np.linalg.inv(M)
+    return np.eye(M.shape[0]) - J.T @ np.linalg.inv(J @ Minv @ J.T) @ J @ Minv
+
+
+def bare_terms(J: jax.Array, M: jax.Array) -> nsi_jax.Terms:
+    """Terms with only J and M set (all the projector reads)."""
+    n = J.shape[1]
+    z = functools.partial(jnp.zeros, dtype=J.dtype)
+    return nsi_jax.Terms(
+        q=z(n), qdot=z(n), M=M, J=J, g=z(n), c=z(n), p_world_ee=z(3),
+        R_world_ee=jnp.eye(3, dtype=J.dtype), xdot_world_ee=z(6), Jdot=z((6, n)),
+        Jdot_qdot=z(6),
+    )  # fmt: skip
+
+
+@functools.cache
+def default_null_fn():
+    """jit(vmap) of the default ControllerConfig's P, P τ₀ and the gradients (rev) wrt J and
+    M of ⟨W, P⟩ and w·(P τ₀) (W, w fixed random weights): one forward trace, two pullbacks.
+    Retraced per shape (n = 8, 9; the batch is always N_ID)."""
+    cfg = ControllerConfig()
+
+    def one(J, M, tau0, W, w):
+        def f(J, M):
+            t = bare_terms(J, M)
+            return projector(t, cfg), project_null(t, cfg, tau0)
+
+        (P, Ptau), pullback = jax.vjp(f, J, M)
+        zP, zt = jnp.zeros_like(P), jnp.zeros_like(Ptau)
+        return {"P": P, "Ptau": Ptau, "dP": pullback((W, zt)), "dPtau": pullback((zP, w))}
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)), compiler_options=JIT_OPTS)
+
+
+def default_null(Js, Ms, seed=0):
+    """Evaluate :func:`default_null_fn` on stacked J (B, 6, n), M (B, n, n), B ≤ N_ID (padded
+    to N_ID: one compile per n), float64; τ₀ (B, n), W and w are random (fixed seed).
+    Returns (numpy outputs, τ₀, W, w)."""
+    rng = np.random.default_rng(seed)
+    B, _, n = Js.shape
+    tau0, W, w = rng.normal(size=(B, n)), rng.normal(size=(n, n)), rng.normal(size=n)
+    pad = [(0, N_ID - B)] + [(0, 0)] * 2
+    args = np.pad(Js, pad, mode="edge"), np.pad(Ms, pad, mode="edge"), np.pad(tau0, pad[:2])
+    with jax.enable_x64(True):
+        out = default_null_fn()(*args, W, w)
+        return jax.tree.map(lambda x: np.asarray(x)[:B], out), tau0, W, w
+
+
+def test_default_projector_regular_postures_r3():
+    """r = 3 (panda_xyrail, 9 DOF): at 100 random postures, wherever σ_min(J) > 0.1, the
+    controller's default P equals Khatib's (explicit numpy inverses) within 1e-6 relative
+    (Frobenius), and P τ₀ = P·τ₀ (1e-12: the same formula without forming P). Expected:
+    the ε fade ε/κ ~ 1e-8 at most (κ: smallest over mean eigenvalue of M, ~0.008 here)."""
+    robot = xyrail()
+    q, _ = random_states(robot, N_ID, seed=11)
+    Js, Ms = map(np.stack, zip(*(mj_J_M(robot, qi) for qi in q), strict=True))
+    out, tau0, _, _ = default_null(Js, Ms)
+    errs, checked = [], 0
+    for i in range(N_ID):
+        s_min = np.linalg.svd(Js[i], compute_uv=False)[-1]
+        PK = np_khatib(Js[i], Ms[i])
+        err = fro(out["P"][i] - PK) / fro(PK)
+        assert rel(out["Ptau"][i], out["P"][i] @ tau0[i]) < 1e-12
+        if s_min > 0.1:
+            checked += 1
+            errs.append(err)
+            assert err < 1e-6, (i, err, s_min)
+    print(f"\nr = 3: P vs Khatib at {checked} postures with σ_min > 0.1: max {max(errs):.1e}")
+    assert checked >= 50  # the random postures are mostly regular (measured: 96 of 100)
+
+
+def singular_jacobians(n: int, J_reg: np.ndarray) -> dict[str, np.ndarray]:
+    """Exactly singular 6×n Jacobians: rank 5 (a zero row: every 6×6 minor is exactly 0, so
+    the basis is exactly Z = 0), J = 0, rank 5 and rank 4 (products of random factors: minors
+    at rounding level), and the regular J_reg."""
+    rng = np.random.default_rng(n)
+    zero_row = J_reg.copy()
+    zero_row[2] = 0.0
+    return {
+        "zero_row": zero_row,
+        "zero": np.zeros((6, n)),
+        "rank5": rng.normal(size=(6, 5)) @ rng.normal(size=(5, n)),
+        "rank4": rng.normal(size=(6, 4)) @ rng.normal(size=(4, n)),
+        "regular": J_reg,
+    }
+
+
+@pytest.mark.parametrize("robot_id", ["panda_rail", R3_ID])
+def test_default_projector_finite_at_singular(robot_id):
+    """r = 2 and r = 3: the default P and P τ₀ and the gradients of a scalar of each wrt J
+    and M are finite at exactly singular J (rank 5, rank 4, Z = 0); P has faded there
+    (|P| < 1e-6; exactly 0 when Z = 0). At a regular J the gradients are checked
+    against central differences along a random direction (h = 1e-6: truncation ~h²·|f⁽³⁾|
+    ≈ 1e-12, rounding ~1e-16/h ≈ 1e-10; asserted to 1e-6 relative)."""
+    robot = xyrail() if robot_id == R3_ID else get_robot(robot_id)
+    n = robot.n
+    # a generic posture: at q0 (symmetric) several maximal minors tie, so the max-volume
+    # split can differ between J ± h ΔJ, and the ε fade (~1e-10 relative) differs between
+    # the two bases: a jump that a central difference with h = 1e-6 magnifies to ~1e-4.
+    J_reg, M = mj_J_M(robot, random_states(robot, 1, seed=5)[0][0])
+    cases = singular_jacobians(n, J_reg)
+    names = list(cases)
+    rng = np.random.default_rng(1)
+    dJ, dM = rng.normal(size=(6, n)), rng.normal(size=(n, n))
+    dM = dM + dM.T
+    h = 1e-6
+    Js = np.stack([*cases.values(), J_reg + h * dJ, J_reg - h * dJ, J_reg, J_reg])
+    Ms = np.stack([M] * (len(names) + 2) + [M + h * dM, M - h * dM])
+    out, tau0, W, w = default_null(Js, Ms)
+    for leaf in jax.tree.leaves(out):
+        assert np.all(np.isfinite(leaf))
+    for i, name in enumerate(names):
+        if name == "regular":
+            continue
+        assert np.abs(out["P"][i]).max() < 1e-6, (name, np.abs(out["P"][i]).max())
+        assert np.abs(out["Ptau"][i]).max() < 1e-6 * np.abs(tau0[i]).max(), name
+        if name in ("zero_row", "zero"):
+            assert not np.any(out["P"][i]) and not np.any(out["Ptau"][i]), name
+    # the same τ₀ at every finite-difference point: rows k.. of tau0 differ, so use P·τ₀ of
+    # row i_reg's τ₀ for both scalars (P is returned; P τ₀ = P·τ₀ checked in the r = 3 test)
+    i_reg, k = names.index("regular"), len(names)
+    sP = [np.sum(W * out["P"][j]) for j in range(k, k + 4)]
+    sPtau = [np.dot(w, out["P"][j] @ tau0[i_reg]) for j in range(k, k + 4)]
+    for key, s in (("dP", sP), ("dPtau", sPtau)):
+        gJ, gM = out[key][0][i_reg], out[key][1][i_reg]
+        for g, d, (plus, minus) in ((gJ, dJ, s[0:2]), (gM, dM, s[2:4])):
+            fd = (plus - minus) / (2 * h)
+            assert abs(np.sum(g * d) - fd) < 1e-6 * max(abs(fd), 1.0), (key, np.sum(g * d), fd)
 
 
 # ---- 2. τ against the numpy law --------------------------------------------------------------

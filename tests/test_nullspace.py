@@ -27,7 +27,11 @@ def _x64():
 
 from nsi_jax import nullspace as ns  # noqa: E402
 
-KINDS = ("cofactor", "partitioned", "partitioned_scaled", "orthonormal", "auto")
+KINDS = ("cofactor", "partitioned", "partitioned_scaled", "orthonormal", "auto")  # auto: max_volume
+# for r ≥ 2 (checked in test_finite_at_singular_jacobian, so not compiled twice here)
+# XLA's backend optimizations dominate the compile time of the derivative programs and buy
+# nothing for the few evaluations a test makes (values are the same).
+JIT_OPTS = {"xla_backend_optimization_level": 0}
 
 
 def kinds_for(n: int) -> tuple[str, ...]:
@@ -161,6 +165,44 @@ def test_partitioned_equals_scaled_over_det(n):
         assert rel(both_partitioned(J, None)[1], cofactor_definition(J)[None]) < 1e-12
 
 
+def best_split(J: np.ndarray) -> tuple[list[int], list[int], float]:
+    """numpy: (main columns S, redundant columns R, det J_S) of the largest |6×6 minor|."""
+    n = J.shape[1]
+    subsets = list(itertools.combinations(range(n), 6))
+    dets = [np.linalg.det(J[:, list(S)]) for S in subsets]
+    k = int(np.argmax(np.abs(dets)))
+    return list(subsets[k]), [c for c in range(n) if c not in subsets[k]], float(dets[k])
+
+
+@pytest.mark.parametrize("n", [7, 8, 9])
+def test_max_volume_is_best_split(n):
+    """basis_max_volume = the partitioned basis [−(J_S⁻¹ J_R)ᵀ, I] on the split of largest
+    |det J_S| (numpy, every split) times d/√(d² + δ²) (d = det J_S), to 1e-12 relative, for
+    columns scaled over four decades and a singular default J_m. The unit-scale basis has entries
+    ≤ 1 and singular values in [1, √(1 + 6r)] (maximal-volume property; 1e-12 rounding), and
+    the damped P₃ on it equals Khatib's to 1e-8 relative (the fade ε/κ ≤ 1e-9 for these
+    cond(M) ≲ 10 inertias: no scale-dependent fade)."""
+    r = n - 6
+    for seed in range(3):
+        J, M = random_problem(n, seed=90 + seed)
+        J = J * np.logspace(-2, 2, n)[np.random.default_rng(seed).permutation(n)]
+        if seed == 2:
+            J[:, n - r - 1] = J[:, 0]  # the default split's J_m is singular
+        S, R, u = best_split(J)
+        Z_unit = np.zeros((r, n))
+        Z_unit[:, S] = -np.linalg.solve(J[:, S], J[:, R]).T
+        Z_unit[:, R] = np.eye(r)
+        g = u / np.sqrt(u * u + ns.DELTA_MAX_VOLUME**2)  # signed: Z̄ = det(J_S)·Z_unit
+        out = jit_all("auto" if n > 7 else "max_volume")(J, M)  # auto: shares the compile
+        Z, P = np.asarray(out["Z"]), np.asarray(out["P"])
+        assert rel(Z, g * Z_unit) < 1e-12, seed
+        assert np.abs(Z_unit).max() <= 1.0 + 1e-12
+        sv = np.linalg.svd(Z_unit, compute_uv=False)
+        assert sv.min() >= 1.0 - 1e-12 and sv.max() <= np.sqrt(1 + 6 * r) + 1e-12, sv
+        Pk = np.asarray(khatib(J, M))
+        assert np.linalg.norm(P - Pk) / np.linalg.norm(Pk) < 1e-8, seed
+
+
 # ---- projectors -------------------------------------------------------------------------------
 
 
@@ -258,7 +300,13 @@ def _singular_cases(n: int) -> list[tuple[str, np.ndarray]]:
     zero_row[4] = 0.0  # exact rank 5: every 6×6 minor is exactly 0
     equal_cols = rng.standard_normal((6, n))
     equal_cols[:, 1] = equal_cols[:, 0]  # full rank, but J_m (first 6 columns) singular
-    return [("zero_row", zero_row), ("rank5", rank5(n, n)), ("equal_cols", equal_cols)]
+    rank4 = rng.standard_normal((6, 4)) @ rng.standard_normal((4, n))
+    return [
+        ("zero_row", zero_row),
+        ("rank5", rank5(n, n)),
+        ("rank4", rank4),
+        ("equal_cols", equal_cols),
+    ]
 
 
 @functools.cache
@@ -279,20 +327,24 @@ def jit_grads(kind: str):
             ns.projector_dynamic(ns.basis(J, kind), M),
             jax.jacfwd(f_Z)(J),
             jax.grad(f_P, argnums=(0, 1))(J, M),
-        )
+        ),
+        compiler_options=JIT_OPTS,
     )
 
 
 @pytest.mark.parametrize("n", [7, 8])
 def test_finite_at_singular_jacobian(n):
-    """Cofactor, scaled and auto bases and the damped P₃ at exactly singular J (rank 5, or J_m
-    singular): finite values, finite jacfwd of Z and finite jax.grad of a scalar of P w.r.t.
-    J and M; P fades to ~0 (|P| < 1e-6) where J has rank 5, and Z is exactly 0 for a zero
-    row. (For r ≥ 2 with J_m singular, Z̄ loses rank and the damping keeps Z M Zᵀ SPD.)"""
+    """Cofactor, scaled, max-volume and auto bases and the damped P₃ at exactly singular J
+    (rank 5 or 4), or J_m singular: finite values, finite jacfwd of Z and finite jax.grad of a
+    scalar of P w.r.t. J and M; P fades to ~0 (|P| < 1e-6) where J is rank-deficient, and Z
+    is exactly 0 for a zero row. Where only the default J_m is singular (J of full rank), the
+    scaled basis loses rank (the damping keeps Z M Zᵀ SPD) while the max-volume basis, auto
+    for r ≥ 2, still gives the exact projector (1e-9 absolute, as the projector tests)."""
     _, M = random_problem(n, seed=40 + n)
-    # "auto" is the cofactor basis for r = 1 and the scaled one for r ≥ 2 (checked here, so
-    # its derivatives are covered by those kinds without compiling it again)
-    kinds = ("cofactor", "partitioned_scaled") if n == 7 else ("partitioned_scaled",)
+    # "auto" is the cofactor basis for r = 1 and the max-volume one for r ≥ 2 (checked here,
+    # so its derivatives are covered by those kinds without compiling it again)
+    # (r = 3 at singular J: tests/test_controller.py::test_default_projector_finite_at_singular)
+    kinds = {7: ("cofactor", "partitioned_scaled"), 8: ("max_volume", "partitioned_scaled")}[n]
     for name, J in _singular_cases(n):
         np.testing.assert_array_equal(
             jit_all("auto")(J, M)["Z"], jit_all(kinds[0])(J, M)["Z"], err_msg=name
@@ -304,6 +356,8 @@ def test_finite_at_singular_jacobian(n):
             Z, P = outs[0], outs[1]
             if name != "equal_cols":
                 assert np.abs(P).max() < 1e-6, (name, kind, np.abs(P).max())
+            elif kind == "max_volume":
+                np.testing.assert_allclose(P, khatib(J, M), atol=1e-9, err_msg=name)
             if name == "zero_row":
                 assert np.array_equal(np.asarray(Z), np.zeros_like(Z)), (name, kind)
 
