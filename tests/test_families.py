@@ -498,7 +498,9 @@ def test_new_config_errors(kwargs, field):
 def test_stateless_torque_rejects_stateful_options():
     panda = get_robot("panda")
     cfg = fam.family_config("cartesian_impedance_controller")  # delta_tau_max 1 Nm
-    target = Target.hold(panda, jnp.zeros(panda.n))
+    z = jnp.zeros(3)
+    target = Target(z, jnp.eye(3), jnp.zeros(panda.n), jnp.zeros(6), jnp.zeros(6))
+    # raised before any computation (the bare data template is never read)
     with pytest.raises(ConfigError, match="max_delta_tau_Nm"):
         nsi_jax.torque(panda, panda.data_template, Gains.default(panda), target, cfg)
 
@@ -630,3 +632,44 @@ def test_tune_family_bad_input(tmp_path, capsys, extra, field):
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and field in err, err
     assert not out.exists()
+
+
+def test_damped_projectors_finite_gradients_at_singular_J():
+    """λ > 0: value and gradient of the damped projections stay finite where J loses rank
+    (two equal columns and a zero row) — the reason the packages damp; the SVD form equals the
+    solve form there too (kinematic 1e-10: cond(J Jᵀ + λ² I) ≤ |J|²/λ² ~ 1e3 at λ = 0.2, ~1e6 at
+    0.01; dynamic 1e-8: cond(A² + λ² I) is the square)."""
+    from nsi_jax import damped_pinv as dp
+
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        J = rng.normal(size=(6, 7))
+        J[:, 1] = J[:, 0]
+        J[5, :] = 0.0
+        A = rng.normal(size=(7, 7))
+        M = A @ A.T + 7.0 * np.eye(7)
+        v = rng.normal(size=7)
+
+        @functools.partial(jax.jit, compiler_options=JIT_OPTS)
+        def evaluate(J, M, v, lam):
+            def sq(f):
+                return lambda J, M: jnp.sum(f(J, M) ** 2)
+
+            kin = sq(lambda J, M: dp.project_kinematic_damped(J, v, lam))
+            dyn = sq(lambda J, M: dp.project_dynamic_damped(J, M, v, lam))
+            return {
+                "P_kin": dp.projector_kinematic_damped(J, lam),
+                "Pv_kin": dp.project_kinematic_damped(J, v, lam),
+                "P_dyn": dp.projector_dynamic_damped(J, M, lam),
+                "Pv_dyn": dp.project_dynamic_damped(J, M, v, lam),
+                "grads": (jax.grad(kin, (0, 1))(J, M), jax.grad(dyn, (0, 1))(J, M)),
+            }
+
+        for lam in (0.2, 0.01):
+            out = jax.tree.map(np.asarray, evaluate(J, M, v, lam))
+            P_kin = np.eye(7) - J.T @ pinv_svd(J.T, lam)
+            Minv = np.linalg.inv(M)
+            P_dyn = np.eye(7) - J.T @ pinv_svd(J @ Minv @ J.T, lam) @ J @ Minv
+            assert rel(out["P_kin"], P_kin) < 1e-10 and rel(out["Pv_kin"], P_kin @ v) < 1e-10
+            assert rel(out["P_dyn"], P_dyn) < 1e-8 and rel(out["Pv_dyn"], P_dyn @ v) < 1e-8
+            assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(out["grads"]))
