@@ -378,6 +378,200 @@ def _eq_bodies(m: mujoco.MjModel, e: int) -> list[int]:
     return ids
 
 
+def _read_spec(xml: Path, meshes: str) -> tuple[mujoco.MjSpec, mujoco.MjModel, int, list[str]]:
+    """(spec, compiled original, mesh geoms dropped, warnings); missing mesh files are an error
+    unless ``meshes == "drop"``."""
+    if meshes not in ("load", "drop"):
+        raise RobotModelError(f"meshes: 'load' or 'drop', got {meshes!r}")
+    try:
+        spec = mujoco.MjSpec.from_file(str(xml))
+    except ValueError as e:
+        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
+    dropped, warnings = 0, []
+    if meshes == "drop":
+        dropped, warnings = _drop_meshes(spec)
+    else:
+        missing = _check_mesh_files(spec, xml)
+        if missing:
+            mesh, p = missing[0]
+            more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+            raise RobotFileNotFoundError(
+                f"mesh {mesh.name!r} of '{xml}': file '{p}' not found{more}; put the mesh files "
+                "there, or load without them: load_robot(..., meshes='drop') / --drop-meshes "
+                "(drops the geoms that use meshes)"
+            )
+    try:
+        orig = spec.compile()
+    except ValueError as e:
+        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
+    return spec, orig, dropped, warnings
+
+
+def _check_arm(m: mujoco.MjModel, arm: list[int], xml: Path, ee_label: str) -> None:
+    """Arm joints are hinge/slide, at least 6, and no body mixes arm and held joints."""
+    for j in arm:
+        t = int(m.jnt_type[j])
+        if t not in (int(_JNT.mjJNT_HINGE), int(_JNT.mjJNT_SLIDE)):
+            raise RobotModelError(
+                f"joints: {_joint_label(m, j)!r} is a {_TYPE_NAMES[t]} joint; arm joints must be "
+                "hinge or slide joints"
+            )
+    if len(arm) < TASK_DIM:
+        raise RobotModelError(
+            f"model '{xml}' has {len(arm)} joints on the chain to the end-effector {ee_label}; "
+            f"Cartesian impedance in 6-D needs at least 6 (redundancy r = n - 6 >= 0): pick an "
+            "ee further out, or pass all arm joints in joints=[...]"
+        )
+    arm_bodies = {int(m.jnt_bodyid[j]) for j in arm}
+    for j in range(m.njnt):
+        b = int(m.jnt_bodyid[j])
+        if j not in arm and b in arm_bodies:
+            others = [_joint_label(m, i) for i in arm if int(m.jnt_bodyid[i]) == b]
+            raise RobotModelError(
+                f"joints: body {_name(m, _OBJ.mjOBJ_BODY, b)!r} has arm joint(s) {others} and "
+                f"held joint {_joint_label(m, j)!r}; list all of a body's joints or none"
+            )
+
+
+def _ee_offset(ee_offset_m: Sequence[float] | None) -> np.ndarray:
+    offset = np.zeros(3) if ee_offset_m is None else np.asarray(ee_offset_m, np.float64)
+    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+        raise RobotModelError(f"ee_offset_m: 3 finite numbers [m], got {list(np.ravel(offset))}")
+    return offset
+
+
+def _tendon_plan(m: mujoco.MjModel, arm: set[int], root) -> tuple[set[int], dict, list[str]]:
+    """(tendons to delete, {tendon: touches the arm}, report lines). A tendon with a passive
+    force that couples arm and held joints is an error."""
+    delete, touches, removed = set(), {}, []
+    for t in range(m.ntendon):
+        tj, tb = _tendon_joints(m, t)
+        held = tj - arm
+        touches[t] = bool(tj & arm) or len({root(b) for b in tb}) > 1
+        passive = bool(m.tendon_stiffness[t] or m.tendon_damping[t] or m.tendon_frictionloss[t])
+        tname = _name(m, _OBJ.mjOBJ_TENDON, t)
+        if held and passive and touches[t]:
+            raise RobotModelError(
+                f"tendon {tname!r} couples arm joints to held joints "
+                f"{sorted(_joint_label(m, j) for j in held)} with stiffness/damping/friction; "
+                "remove it from the model, or put those joints in joints=[...]"
+            )
+        if not touches[t] or not passive or held:
+            delete.add(t)
+            why = "held parts only" if not touches[t] else "no passive force, actuation only"
+            removed.append(f"tendon {tname!r} ({why})")
+    return delete, touches, removed
+
+
+def _equality_plan(
+    m: mujoco.MjModel, arm: set[int], touches: dict, root, xml: Path
+) -> tuple[set[int], list[str], list[str]]:
+    """(equalities to delete, report lines, warnings). One that couples the arm to a held part
+    (or to the world) is an error."""
+    E = mujoco.mjtEq
+    delete, removed, warnings = set(), [], []
+    for e in range(m.neq):
+        label, et = _eq_label(m, e), int(m.eq_type[e])
+        objs = {int(m.eq_obj1id[e])} | ({int(m.eq_obj2id[e])} if m.eq_obj2id[e] >= 0 else set())
+        why = None
+        if not m.eq_active0[e]:
+            why = "inactive"
+        elif et == int(E.mjEQ_JOINT) and not objs & arm:
+            why = "held joints only"
+        elif et == int(E.mjEQ_JOINT) and objs <= arm:
+            warnings.append(
+                f"equality {label} couples arm joints: kept, MJX runs its constraint solver "
+                "every step (slower, no reverse-mode gradients)"
+            )
+            continue
+        elif et == int(E.mjEQ_TENDON) and not any(touches[t] for t in objs):
+            why = "tendons of held parts only"
+        elif et in (int(E.mjEQ_CONNECT), int(E.mjEQ_WELD)):
+            if len({root(b) for b in _eq_bodies(m, e)}) == 1:
+                why = "bodies rigidly attached once welded"
+        if why is None:
+            raise RobotModelError(
+                f"equality constraint {label} in '{xml}' couples the arm to another part; "
+                "remove it from the model (or make it inactive), or change joints=[...]"
+            )
+        delete.add(e)
+        removed.append(f"equality {label} ({why})")
+    return delete, removed, warnings
+
+
+def _weld(spec: mujoco.MjSpec, m: mujoco.MjModel, d: mujoco.MjData, held: list[int]) -> None:
+    """Delete the held joints, baking each body's pose at the held values (from ``d``, the
+    original's kinematics) into its pos/quat relative to its parent."""
+    bodies = {int(m.jnt_bodyid[j]) for j in held}
+    poses = {b: _local_pose(d, int(m.body_parentid[b]), b) for b in bodies}
+    for b in spec.bodies:
+        if b.id in poses:
+            if b.frame is not None:
+                raise RobotModelError(
+                    f"body {b.name!r} sits in a <frame> and has held joints; move it out of the "
+                    "frame or make its joints arm joints"
+                )
+            b.pos, b.quat = poses[b.id]
+            b.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    held_ids = set(held)
+    for jn in [j for j in spec.joints if j.id in held_ids]:
+        spec.delete(jn)
+
+
+def _strip(spec: mujoco.MjSpec, eqs: set[int], tendons: set[int], contacts: bool) -> int:
+    """Delete actuators, sensors, keyframes and the planned equalities and tendons; without
+    ``contacts`` zero every geom's contype/conaffinity and delete explicit pairs (returned)."""
+    for group in (spec.actuators, spec.sensors, spec.keys):
+        for x in list(group):
+            spec.delete(x)
+    for e in [e for e in spec.equalities if e.id in eqs]:
+        spec.delete(e)
+    for t in [t for t in spec.tendons if t.id in tendons]:
+        spec.delete(t)
+    pairs = 0
+    if not contacts:
+        for g in spec.geoms:
+            g.contype, g.conaffinity = 0, 0
+        for p in list(spec.pairs):
+            spec.delete(p)
+            pairs += 1
+    return pairs
+
+
+def _add_ee_site(
+    spec: mujoco.MjSpec, m: mujoco.MjModel, kind: str, ee: str, ee_id: int, offset: np.ndarray
+) -> str:
+    """Name of the plant's end-effector site: ``ee`` itself (a site, no offset), else a site
+    :data:`EE_SITE` added at the offset in the site's or body's frame."""
+    if kind == "site" and not np.any(offset):
+        return ee
+    if kind == "site":
+        pos0, quat0, body_id = (
+            m.site_pos[ee_id].copy(),
+            m.site_quat[ee_id].copy(),
+            m.site_bodyid[ee_id],
+        )
+    else:
+        pos0, quat0, body_id = np.zeros(3), np.array([1.0, 0, 0, 0]), ee_id
+    shift = np.zeros(3)
+    mujoco.mju_rotVecQuat(shift, offset, quat0)
+    body = next(b for b in spec.bodies if b.id == body_id)
+    body.add_site(name=EE_SITE, pos=pos0 + shift, quat=quat0, size=[0.01, 0, 0])
+    return EE_SITE
+
+
+def _plant_warnings(plant: mujoco.MjModel) -> list[str]:
+    warnings = [
+        f"joint {_joint_label(plant, int(plant.dof_jntid[i]))!r} has frictionloss: MJX runs its "
+        "constraint solver every step (slower, no reverse-mode gradients)"
+        for i in range(plant.nv)
+        if plant.dof_frictionloss[i] > 0
+    ]
+    if np.any(plant.body_gravcomp != 0):
+        warnings.append("bodies with gravcomp: nsi_jax's gravity model g(q) ignores gravcomp")
+    return warnings
+
+
 def build_plant(
     xml: Path,
     ee: str | None,
@@ -396,60 +590,18 @@ def build_plant(
     Raises:
       RobotModelError: each unusable structure, with the fix in the message.
     """
-    if meshes not in ("load", "drop"):
-        raise RobotModelError(f"meshes: 'load' or 'drop', got {meshes!r}")
-    try:
-        spec = mujoco.MjSpec.from_file(str(xml))
-    except ValueError as e:
-        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
-    warnings: list[str] = []
-    dropped = 0
-    if meshes == "drop":
-        dropped, w = _drop_meshes(spec)
-        warnings += w
-    else:
-        missing = _check_mesh_files(spec, xml)
-        if missing:
-            mesh, p = missing[0]
-            more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
-            raise RobotFileNotFoundError(
-                f"mesh {mesh.name!r} of '{xml}': file '{p}' not found{more}; put the mesh files "
-                "there, or load without them: load_robot(..., meshes='drop') / --drop-meshes "
-                "(drops the geoms that use meshes)"
-            )
-    try:
-        orig = spec.compile()
-    except ValueError as e:
-        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
-
-    m = orig
+    offset = _ee_offset(ee_offset_m)
+    spec, m, dropped, warnings = _read_spec(xml, meshes)
     kind, ee_id, ee_body = _resolve_ee(m, ee, xml)
     ee_label = f"{kind} {ee!r}"
     arm = _arm_joints(m, ee_body, joints, xml, ee_label)
+    _check_arm(m, arm, xml, ee_label)
     arm_set = set(arm)
-    for j in arm:
-        t = int(m.jnt_type[j])
-        if t not in (int(_JNT.mjJNT_HINGE), int(_JNT.mjJNT_SLIDE)):
-            raise RobotModelError(
-                f"joints: {_joint_label(m, j)!r} is a {_TYPE_NAMES[t]} joint; arm joints must be "
-                "hinge or slide joints"
-            )
-    if len(arm) < TASK_DIM:
-        raise RobotModelError(
-            f"model '{xml}' has {len(arm)} joints on the chain to the end-effector {ee_label}; "
-            f"Cartesian impedance in 6-D needs at least 6 (redundancy r = n - 6 >= 0): pick an "
-            "ee further out, or pass all arm joints in joints=[...]"
-        )
-    arm_bodies = {int(m.jnt_bodyid[j]) for j in arm}
     held = [j for j in range(m.njnt) if j not in arm_set]
-    for j in held:
-        b = int(m.jnt_bodyid[j])
-        if b in arm_bodies:
-            others = [_joint_label(m, i) for i in arm if int(m.jnt_bodyid[i]) == b]
-            raise RobotModelError(
-                f"joints: body {_name(m, _OBJ.mjOBJ_BODY, b)!r} has arm joint(s) {others} and "
-                f"held joint {_joint_label(m, j)!r}; list all of a body's joints or none"
-            )
+    arm_bodies = {int(m.jnt_bodyid[j]) for j in arm}
+
+    def root(b: int) -> int:
+        return _rigid_root(m, arm_bodies, b)
 
     # held values: keyframe "home", else qpos0
     key = mujoco.mj_name2id(m, _OBJ.mjOBJ_KEY, "home")
@@ -459,142 +611,26 @@ def build_plant(
     d.qpos[:] = qpos
     mujoco.mj_kinematics(m, d)
 
-    # --- record what goes, then edit the spec
+    # record what goes (ids refer to `m`, compiled from `spec`), then edit the spec
     infos, act_joints = _actuators(m)
     limits = tuple(actuator_torque_limit(m, j, infos, act_joints) for j in arm)
-    removed: list[str] = []
-
-    def root(b: int) -> int:
-        return _rigid_root(m, arm_bodies, b)
-
-    # tendons
-    touches_arm, delete_tendon = {}, set()
-    for t in range(m.ntendon):
-        tj, tb = _tendon_joints(m, t)
-        touches_arm[t] = bool(tj & arm_set) or len({root(b) for b in tb}) > 1
-        passive = (
-            m.tendon_stiffness[t] != 0 or m.tendon_damping[t] != 0 or m.tendon_frictionloss[t] != 0
-        )
-        tname = _name(m, _OBJ.mjOBJ_TENDON, t)
-        if tj & set(held) and passive and touches_arm[t]:
-            held_names = sorted(_joint_label(m, j) for j in tj - arm_set)
-            raise RobotModelError(
-                f"tendon {tname!r} couples arm joints to held joints {held_names} with "
-                "stiffness/damping/friction; remove it from the model, or put those joints in "
-                "joints=[...]"
-            )
-        if not touches_arm[t] or not passive or tj & set(held):
-            delete_tendon.add(t)
-            why = "held parts only" if not touches_arm[t] else "no passive force, actuation only"
-            removed.append(f"tendon {tname!r} ({why})")
-    # equality constraints
-    delete_eq = set()
-    for e in range(m.neq):
-        ename = _eq_label(m, e)
-        et = int(m.eq_type[e])
-        E = mujoco.mjtEq
-        if not m.eq_active0[e]:
-            delete_eq.add(e)
-            removed.append(f"equality {ename} (inactive)")
-            continue
-        if et == int(E.mjEQ_JOINT):
-            js = {int(m.eq_obj1id[e])} | ({int(m.eq_obj2id[e])} if m.eq_obj2id[e] >= 0 else set())
-            if not js & arm_set:
-                delete_eq.add(e)
-                removed.append(f"equality {ename} (held joints only)")
-                continue
-            if js <= arm_set:
-                warnings.append(
-                    f"equality {ename} couples arm joints: kept, MJX runs its constraint solver "
-                    "every step (slower, no reverse-mode gradients)"
-                )
-                continue
-        elif et == int(E.mjEQ_TENDON):
-            ts = {int(m.eq_obj1id[e])} | ({int(m.eq_obj2id[e])} if m.eq_obj2id[e] >= 0 else set())
-            if not any(touches_arm[t] for t in ts):
-                delete_eq.add(e)
-                removed.append(f"equality {ename} (tendons of held parts only)")
-                continue
-        elif et in (int(E.mjEQ_CONNECT), int(E.mjEQ_WELD)):
-            if len({root(b) for b in _eq_bodies(m, e)}) == 1:
-                delete_eq.add(e)
-                removed.append(f"equality {ename} (bodies rigidly attached once welded)")
-                continue
-        raise RobotModelError(
-            f"equality constraint {ename} in '{xml}' couples the arm to another part; "
-            "remove it from the model (or make it inactive), or change joints=[...]"
-        )
-
-    # the geoms' contact flags and the moving mass, for the report
-    collidable = int(np.sum((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
-
-    for j in held:
-        if int(m.jnt_type[j]) == int(_JNT.mjJNT_FREE):
-            warnings.append(
-                f"free joint {_joint_label(m, j)!r} (off the arm's chain) is held: its body is "
-                "fixed where the keyframe puts it"
-            )
-
-    # --- edit the spec (element ids refer to `orig`, compiled from this spec)
-    held_bodies = sorted({int(m.jnt_bodyid[j]) for j in held})
-    poses = {b: _local_pose(d, int(m.body_parentid[b]), b) for b in held_bodies}
-    held_values = tuple(
-        (
-            _joint_label(m, j),
-            tuple(float(x) for x in qpos[m.jnt_qposadr[j] : m.jnt_qposadr[j] + _nq(m, j)]),
-        )
-        for j in held
-    )
-    for a in list(spec.actuators):
-        spec.delete(a)
-    for s in list(spec.sensors):
-        spec.delete(s)
+    del_tendons, touches, removed = _tendon_plan(m, arm_set, root)
+    del_eqs, eq_removed, eq_warnings = _equality_plan(m, arm_set, touches, root, xml)
+    removed += eq_removed
+    warnings += eq_warnings
     if m.nsensor:
         removed.append(f"{m.nsensor} sensor(s)")
     if m.nkey:
         removed.append(f"{m.nkey} keyframe(s) (q0 and the held values are read from them first)")
-    for e in [e for e in spec.equalities if e.id in delete_eq]:
-        spec.delete(e)
-    for t in [t for t in spec.tendons if t.id in delete_tendon]:
-        spec.delete(t)
-    for k in list(spec.keys):
-        spec.delete(k)
-    for b in spec.bodies:
-        if b.id in poses:
-            if b.frame is not None:
-                raise RobotModelError(
-                    f"body {b.name!r} sits in a <frame> and has held joints; move it out of the "
-                    "frame or make its joints arm joints"
-                )
-            pos, quat = poses[b.id]
-            b.pos, b.quat = pos, quat
-            b.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
-    for jn in [j for j in spec.joints if j.id in set(held)]:
-        spec.delete(jn)
-    pairs = 0
-    if not contacts:
-        for g in spec.geoms:
-            g.contype, g.conaffinity = 0, 0
-        for p in list(spec.pairs):
-            spec.delete(p)
-            pairs += 1
-
-    # end-effector site
-    offset = np.zeros(3) if ee_offset_m is None else np.asarray(ee_offset_m, np.float64)
-    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-        raise RobotModelError(f"ee_offset_m: 3 finite numbers [m], got {list(np.ravel(offset))}")
-    if kind == "site" and not np.any(offset):
-        ee_site = ee
-    else:
-        if kind == "site":
-            pos0, quat0 = m.site_pos[ee_id].copy(), m.site_quat[ee_id].copy()
-        else:
-            pos0, quat0 = np.zeros(3), np.array([1.0, 0, 0, 0])
-        shift = np.zeros(3)
-        mujoco.mju_rotVecQuat(shift, offset, quat0)
-        body = next(b for b in spec.bodies if b.id == ee_body)
-        body.add_site(name=EE_SITE, pos=pos0 + shift, quat=quat0, size=[0.01, 0, 0])
-        ee_site = EE_SITE
+    warnings += [
+        f"free joint {_joint_label(m, j)!r} (off the arm's chain) is held: its body is fixed "
+        "where the keyframe puts it"
+        for j in held
+        if int(m.jnt_type[j]) == int(_JNT.mjJNT_FREE)
+    ]
+    _weld(spec, m, d, held)
+    pairs = _strip(spec, del_eqs, del_tendons, contacts)
+    ee_site = _add_ee_site(spec, m, kind, str(ee), ee_id, offset)
     try:
         plant = spec.compile()
     except ValueError as e:
@@ -606,22 +642,18 @@ def build_plant(
             f"'{xml}': the plant has {plant.nv} dofs but {len(arm)} arm joints were found; "
             "report this model to nsi_jax"
         )
-    for j in range(plant.njnt):
-        if plant.dof_frictionloss[j] > 0:
-            warnings.append(
-                f"joint {_joint_label(plant, j)!r} has frictionloss: MJX runs its constraint "
-                "solver every step (slower, no reverse-mode gradients)"
-            )
-    if np.any(plant.body_gravcomp != 0):
-        warnings.append("bodies with gravcomp: nsi_jax's gravity model g(q) ignores gravcomp")
+    warnings += _plant_warnings(plant)
     plant_arm_bodies = {int(b) for b in plant.jnt_bodyid}
     moving = [b for b in range(plant.nbody) if _rigid_root(plant, plant_arm_bodies, b) > 0]
+    collidable = int(np.sum((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
     parts = dict(
         source=str(xml),
         arm_joints=tuple(_joint_label(m, j) for j in arm),
         joint_types=tuple(_TYPE_NAMES[int(m.jnt_type[j])] for j in arm),
         joints_given=joints is not None,
-        held_joints=held_values,
+        held_joints=tuple(
+            (_joint_label(m, j), tuple(float(x) for x in qpos[_qpos_slice(m, j)])) for j in held
+        ),
         held_from=held_from,
         actuators=tuple(infos),
         removed=tuple(removed),
@@ -639,7 +671,7 @@ def build_plant(
     )
     return Plant(
         model=plant,
-        original=orig,
+        original=m,
         ee_site=ee_site,
         arm_joints=parts["arm_joints"],
         arm_qpos_original=np.array([m.jnt_qposadr[j] for j in arm], np.int64),
@@ -650,8 +682,9 @@ def build_plant(
     )
 
 
-def _nq(m: mujoco.MjModel, j: int) -> int:
-    return {int(_JNT.mjJNT_FREE): 7, int(_JNT.mjJNT_BALL): 4}.get(int(m.jnt_type[j]), 1)
+def _qpos_slice(m: mujoco.MjModel, j: int) -> slice:
+    nq = {int(_JNT.mjJNT_FREE): 7, int(_JNT.mjJNT_BALL): 4}.get(int(m.jnt_type[j]), 1)
+    return slice(int(m.jnt_qposadr[j]), int(m.jnt_qposadr[j]) + nq)
 
 
 def manipulability(plant: mujoco.MjModel, site: int, q: np.ndarray) -> float:
