@@ -8,7 +8,12 @@ the packages' public sources (equations only; no code carried over):
 
 ``franka_ros2`` — Cartesian impedance example controller (franka_ros2
 ``franka_example_controllers/src/cartesian_impedance_example_controller.cpp`` and its
-``pseudo_inversion.hpp``, the same equations as franka_ros 0.x for ROS 1):
+``pseudo_inversion.hpp``, as stored at commits 14a8aeb / 20945ce; the orientation error is
+libfranka's ``examples/cartesian_impedance_control.cpp`` one). franka_ros (ROS 1,
+``cartesian_impedance_example_controller.cpp`` at 8d16d34) has the same law except its
+orientation error, the axis-angle of ``q q_d⁻¹`` (= log(R R_dᵀ)), and a 1 Nm per-step clamp:
+emulate it with ``family_config("cartesian_impedance_controller", {"max_delta_tau_Nm": 1.0})``
+plus ``coriolis_compensation=True`` on the result (same λ = 0.2 projector, same 2√K damping).
 
 * ``e = (p − p_d, −R · vec(q⁻¹ q_d))`` after flipping q to the hemisphere of q_d: the vector
   part of the error quaternion of ``R R_dᵀ`` (``rotation_error="quaternion"``);
@@ -17,8 +22,8 @@ the packages' public sources (equations only; no code carried over):
   pseudo-inverse with λ = 0.2 (``pinv_damping=0.2``, projector "kinematic"; it leaks null-space
   torque into the task by ~λ²/σ²);
 * ``τ_d = τ_task + τ_ns + coriolis`` (``coriolis_compensation=True``); the robot adds g.
-  The ROS 2 example has no torque-rate clamp (the ROS 1 example clamps 1 Nm per 1 ms step:
-  option ``max_delta_tau_Nm=1.0``; libfranka's optional 1000 Nm/s limiter is the spec's
+  The ROS 2 example has no torque-rate clamp (option ``max_delta_tau_Nm``, e.g. 1.0 as in the
+  ROS 1 example; libfranka's optional 1000 Nm/s limiter is the spec's
   ``torque_rate_limit_Nm_per_s``).
 
 ``crisp`` — crisp_controllers ``CartesianController`` (``src/cartesian_controller.cpp``,
