@@ -438,17 +438,39 @@ def test_vmap_equals_loop():
 
 
 def test_float32():
-    """float32 in, float32 out; P₃ from every basis within 1e-4 of the float64 Khatib projector
-    (cond ≲ 10 problems; float32 rounding ~1e-6 times small condition factors)."""
-    J, M = random_problem(7, seed=80)
-    Pk = np.asarray(khatib(J, M))
-    J32, M32 = J.astype(np.float32), M.astype(np.float32)
-    for kind in kinds_for(7):
-        out = jit_all(kind)(J32, M32)
-        Z, P = out["Z"], out["P"]
-        assert Z.dtype == jnp.float32
-        assert P.dtype == jnp.float32
-        np.testing.assert_allclose(P, Pk, atol=1e-4, err_msg=kind)
+    """float32 in, float32 out; P₃ from every basis (r = 1; r = 2: the auto max-volume one)
+    within 1e-4 of the float64 Khatib projector (cond ≲ 10 problems; float32 rounding ~1e-6
+    times small condition factors)."""
+    for n, kinds in ((7, kinds_for(7)), (8, ("auto",))):
+        J, M = random_problem(n, seed=80)
+        Pk = np.asarray(khatib(J, M))
+        J32, M32 = J.astype(np.float32), M.astype(np.float32)
+        for kind in kinds:
+            out = jit_all(kind)(J32, M32)
+            Z, P = out["Z"], out["P"]
+            assert Z.dtype == jnp.float32
+            assert P.dtype == jnp.float32
+            np.testing.assert_allclose(P, Pk, atol=1e-4, err_msg=kind)
+
+
+def test_max_volume_switch_is_invisible():
+    """Along a path J(t) (r = 2, Panda-like row scales) on which the max-volume split changes,
+    the damped P₃ of the auto basis stays within 1e-8 relative of Khatib's at every t: a
+    switch of the (non-hysteretic) split moves P by less than the ε fade, about 1e-10 here
+    (cond(M) ≲ 10, so ε/κ ≲ 1e-9), i.e. P is continuous to that level."""
+    J0, M = random_problem(8, seed=120)
+    J1, _ = random_problem(8, seed=121)
+    rows = np.array([0.3, 0.3, 0.3, 1.0, 1.0, 1.0])[:, None]
+    splits, worst = set(), 0.0
+    for t in np.linspace(0.0, 1.0, 41):
+        J = rows * ((1.0 - t) * J0 + t * J1)
+        splits.add(tuple(best_split(J)[1]))
+        P = np.asarray(jit_pdyn("auto")(J, M))
+        Pk = np.asarray(khatib(J, M))
+        worst = max(worst, np.linalg.norm(P - Pk) / np.linalg.norm(Pk))
+    print(f"{len(splits)} splits along the path, max |P - P_khatib| / |P_khatib| = {worst:.1e}")
+    assert len(splits) >= 2, splits  # the path does cross a switch
+    assert worst < 1e-8
 
 
 def test_errors():
