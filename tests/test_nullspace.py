@@ -483,6 +483,8 @@ def test_errors():
         ns.basis_partitioned(J8, cols=(1, 1))
     with pytest.raises(ValueError, match="distinct column indices"):
         ns.basis_partitioned_scaled(J8, cols=(3,))
+    with pytest.raises(ValueError, match="delta must be > 0"):
+        ns.basis_max_volume(J8, delta=0.0)
     with pytest.raises(ValueError, match="unbatched"):
         ns.basis(np.zeros((2, 6, 7)))
     with pytest.raises(ValueError, match="fewer columns"):
