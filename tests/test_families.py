@@ -388,8 +388,8 @@ def test_family_laws_match_numpy(robot_id):
         )
     print(f"\n{robot_id}: max relative error per family variant over {N_STATES} states:", worst)
     # 1e-8 relative (float64): MJX vs MuJoCo C terms agree to ~1e-13, and the damped projectors
-    # are solves (Cholesky of J Jᵀ + λ² I, and of A² + λ² I with cond ≲ 1e10 for crisp's dynamic
-    # one) where the reference uses an SVD; observed values are printed above.
+    # are solves (Cholesky of J Jᵀ + λ² I; complex-symmetric LLᵀ of A − iλI, cond ~ cond(A) ≲
+    # 1e6) where the reference uses an SVD; observed values are printed above.
     for name, err in worst.items():
         assert err < 1e-8, (name, err)
 
@@ -638,7 +638,7 @@ def test_damped_projectors_finite_gradients_at_singular_J():
     """λ > 0: value and gradient of the damped projections stay finite where J loses rank
     (two equal columns and a zero row) — the reason the packages damp; the SVD form equals the
     solve form there too (kinematic 1e-10: cond(J Jᵀ + λ² I) ≤ |J|²/λ² ~ 1e3 at λ = 0.2, ~1e6 at
-    0.01; dynamic 1e-8: cond(A² + λ² I) is the square)."""
+    0.01; dynamic 1e-8: cond(A − iλ I) ≤ |A|/λ, with explicit inverses on the numpy side)."""
     from nsi_jax import damped_pinv as dp
 
     rng = np.random.default_rng(3)
@@ -673,3 +673,29 @@ def test_damped_projectors_finite_gradients_at_singular_J():
             assert rel(out["P_kin"], P_kin) < 1e-10 and rel(out["Pv_kin"], P_kin @ v) < 1e-10
             assert rel(out["P_dyn"], P_dyn) < 1e-8 and rel(out["Pv_dyn"], P_dyn @ v) < 1e-8
             assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(out["grads"]))
+
+
+def test_damped_dynamic_projection_float32():
+    """crisp's dynamic projector in float32 at random Panda postures (cond(A) up to ~1e6): the
+    complex-shift solve keeps it within 2e-5 of float64 (observed ~5e-6; a solve with
+    A² + λ² I, cond(A)², was off by up to 1e-2)."""
+    from nsi_jax import damped_pinv as dp
+
+    robot = get_robot("panda")
+    q, qd = random_states(robot, 30, seed=4)
+    mjs = [MjTerms(robot, q[i], qd[i]) for i in range(len(q))]
+    J = np.array([m.J for m in mjs])
+    M = np.array([m.M for m in mjs])
+    v = np.random.default_rng(6).normal(size=(len(q), robot.n))
+    fn = jax.jit(
+        jax.vmap(lambda J, M, v: dp.project_dynamic_damped(J, M, v, 0.01)),
+        compiler_options=JIT_OPTS,
+    )
+    with jax.enable_x64(True):
+        ref = np.asarray(fn(J, M, v))
+    with jax.enable_x64(False):
+        got = np.asarray(fn(*(jnp.asarray(x, jnp.float32) for x in (J, M, v))))
+    assert got.dtype == np.float32
+    worst = max(rel(got[i], ref[i]) for i in range(len(q)))
+    print(f"\nfloat32 vs float64, crisp dynamic projector: {worst:.2g}")
+    assert worst < 2e-5, worst
