@@ -155,10 +155,14 @@ def _check_family(family: str) -> None:
         )
 
 
+def _is_number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
+
+
 def _positive_or_none(name: str, v: Any) -> float | None:
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+    if not _is_number(v):
         raise ConfigError(f"{name}: must be a positive number or None, got {v!r}")
     if not (np.isfinite(v) and v > 0):
         raise ConfigError(f"{name}: must be a positive number or None, got {v!r}")
@@ -195,11 +199,11 @@ def resolve_options(family: str, options: Mapping[str, Any] | None = None) -> di
                 )
             continue
         if key == "pinv_damping" and value is not None:
-            if isinstance(value, bool) or not (np.isfinite(value) and value >= 0):
+            if not (_is_number(value) and np.isfinite(value) and value >= 0):
                 raise ConfigError(f"pinv_damping: must be a number >= 0, got {value!r}")
             value = float(value)
         elif key == "output_torque_filter" and value is not None:
-            if isinstance(value, bool) or not (np.isfinite(value) and 0 < value <= 1):
+            if not (_is_number(value) and np.isfinite(value) and 0 < value <= 1):
                 raise ConfigError(f"output_torque_filter: must be in (0, 1] or None, got {value!r}")
             value = float(value)
         elif key == "coriolis_compensation":

@@ -470,6 +470,7 @@ def test_family_config_fields():
         ("cartesian_impedance_controller", {"coriolis_compensation": True}, "coriolis_"),
         ("crisp", {"max_delta_tau_Nm": -1.0}, "max_delta_tau_Nm"),
         ("crisp", {"pinv_damping": float("nan")}, "pinv_damping"),
+        ("crisp", {"pinv_damping": "0.2"}, "pinv_damping"),
         ("crisp", {"output_torque_filter": 1.5}, "output_torque_filter"),
         ("crisp", {"coriolis_compensation": "yes"}, "coriolis_compensation"),
     ],
