@@ -59,7 +59,10 @@ plus ``coriolis_compensation=True`` on the result (same λ = 0.2 projector, same
 
 All three command the torque *without* gravity: the robot adds it. The family configs keep the
 base config's ``gravity_compensation`` (default True): in simulation that stage is the robot's
-gravity compensation, applied after the controller's rate clamp exactly as on the robot.
+gravity compensation, applied after the controller's rate clamp exactly as on the robot. (crisp
+with ``use_gravity_compensation: true`` clamps and filters τ including g; our law clamps τ − g,
+the same while g changes by less than the clamp per step.) None of the three clips the command
+to the joint torque limits; the base config's ``saturate`` stands for the actuators.
 
 Gains: the robot-side numbers map one to one onto :class:`Gains` (stiffness matrices; damping
 "unit_mass" with ratios = the factor on 2√K, or "absolute"); Franka's rotational stiffness acts
