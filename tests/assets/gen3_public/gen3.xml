@@ -1,5 +1,6 @@
 <!--
-  nsi_jax test fixture: a Kinova-Gen3-like 7-DOF arm laid out the way widely used public MJCF files are.
+  nsi_jax test fixture: a Kinova-Gen3-like 7-DOF arm laid out the way widely used public MJCF
+  files are.
   Our own file: body frames follow Kinova's published Gen3 7-DOF kinematics (URDF joint origins);
   masses, centres of mass and inertias are approximate (diagonal inertias), chosen for the test.
   Structures under test: continuous joints 1, 3, 5, 7 (no range), `position` actuators with kp,

@@ -1,11 +1,11 @@
 <!--
-  nsi_jax test fixture: a Franka-Panda-like arm laid out the way widely used public MJCF files are
-  (the arm-only variant).
-  Our own file: kinematics are the published modified-DH Panda frames (Franka FCI documentation), link inertials as in assets/panda/panda.xml (Gaz et al., RA-L 2019); the hand
-  and finger inertials are round numbers.
-  Structures under test: visual and collision mesh geoms (tiny tetrahedra in meshes/), `position` actuators with kp, kv, ctrlrange (radians) and forcerange,
-  joint damping and armature from a default class, keyframe "home", NO site.
-  Expected torque limits: the actuators' forcerange, 87 Nm (joints 1-4) and 12 Nm (5-7).
+  nsi_jax test fixture: a Franka-Panda-like arm laid out the way widely used public MJCF files
+  are (the arm-only variant). Our own file: kinematics are the published modified-DH Panda
+  frames (Franka FCI documentation), link inertials as in assets/panda/panda.xml (Gaz et al.,
+  RA-L 2019); the hand and finger inertials are round numbers. Structures under test: visual and
+  collision mesh geoms (tiny tetrahedra in meshes/), `position` actuators with kp, kv, ctrlrange
+  (radians) and forcerange, joint damping and armature from a default class, keyframe "home", NO
+  site. Expected torque limits: the actuators' forcerange, 87 Nm (joints 1-4) and 12 Nm (5-7).
 -->
 <mujoco model="panda_arm">
   <compiler angle="radian" meshdir="meshes" autolimits="true"/>
