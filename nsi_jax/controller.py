@@ -80,8 +80,8 @@ class ControllerConfig:
         Both equal the packages' SVD form ``V diag(σ/(σ² + λ²)) Uᵀ``.
       coriolis_compensation: add ``c = C(q, q̇) q̇`` (``Terms.c``, MuJoCo's bias force minus
         gravity) to the commanded torque before the rate limit (franka_ros2; crisp's
-        ``use_coriolis_compensation``). In the episode engine with an unknown payload, ``c``
-        also holds the payload's gravity (``Terms.c = qfrc_bias − g_nominal``).
+        ``use_coriolis_compensation``). The episode engine hands the law the plant's C q̇ (its
+        ``Terms.c = qfrc_bias − g_nominal`` would also hold an unknown payload's gravity).
       max_delta_tau_Nm: limit on the change of τ − g per control step [Nm] (franka_ros 1.0,
         crisp ``max_delta_tau`` 0.5, Mayr ``delta_tau_max`` 1.0); None = off. With
         ``torque_rate_limit_Nm_per_s`` also set, the tighter of the two applies. Needs a

@@ -221,6 +221,11 @@ def episode_fn(
             ipos = nominal.body_ipos if payload_on else None
             g_nominal = gravity_torque(robot, nominal, d, body_ipos=ipos)
             t = terms(robot, d, model=m, with_jdot=cfg.feedforward, g=g_nominal)
+            if cfg.coriolis_compensation and payload_on:
+                # the controller's C(q, q̇) q̇ (robot-side families): the plant's bias force
+                # minus the plant's gravity; Terms.c = qfrc_bias − g_nominal would also hand
+                # the controller the payload's (unknown) gravity
+                t = t._replace(c=d.qfrc_bias - gravity_torque(robot, m, d))
             tm = _measured_terms(t, ep, spec, step)
             target = target_at(spec, pose0, ep, step)
             C_times = None
