@@ -28,7 +28,7 @@ plus ``coriolis_compensation=True`` on the result (same λ = 0.2 projector, same
 
 ``crisp`` — crisp_controllers ``CartesianController`` (``src/cartesian_controller.cpp``,
 ``src/cartesian_controller.yaml``, ``include/crisp_controllers/utils/pseudo_inverse.hpp``,
-``torque_rate_saturation.hpp``, ``fiters.hpp``; version of 2026 with per-axis gains):
+``torque_rate_saturation.hpp``, ``fiters.hpp``; commits 0ea6f6d / 5075de9, per-axis gains):
 
 * ``e = (p_d − p, log3(R_d Rᵀ))`` in the world frame (= −x̃ of our axis-angle law), each
   component clamped to ``error_clip`` (0.1 m, 0.5 rad: ``error_clip="per_axis"``);
@@ -47,8 +47,9 @@ plus ``coriolis_compensation=True`` on the result (same λ = 0.2 projector, same
   operational-space mode (off by default).
 
 ``cartesian_impedance_controller`` — M. Mayr et al.'s Cartesian-Impedance-Controller
-(``src/cartesian_impedance_controller.cpp``, ``src/pseudo_inversion.h``,
-``src/cartesian_impedance_controller_parameters.yaml``; ROS 2 parameter file):
+(``src/cartesian_impedance_controller.cpp``, the version with ``calculateCommandedTorques``
+and ``tau_c_``; ``src/pseudo_inversion.h`` at d3f88a0;
+``src/cartesian_impedance_controller_parameters.yaml`` at 05bac87, the ROS 2 parameter file):
 
 * ``e = (p − p_d, axis·angle of q q_d⁻¹)`` after the hemisphere flip (= log(R R_dᵀ));
 * ``τ_task = Jᵀ (−K e − D J q̇)``, K per axis, D_ii = f_i · 2√K_ii (damping factors);
