@@ -623,6 +623,13 @@ def test_tune_family_names_match():
     [
         (["--family", "franka"], "--family"),
         (["--family", "crisp", "--param", "full"], "--param"),
+        (["--family", "crisp", "--family-options", "{foo: 1}"], "--family-options: foo"),
+        (["--family-options", "{nullspace_projector: dynamic}"], "--family-options"),
+        (["--family", "crisp", "--family-options", "[1, 2]"], "--family-options"),
+        (
+            ["--family", "franka_ros2", "--family-options", "{nullspace_projector: dynamic}"],
+            "--family-options: nullspace_projector",
+        ),
     ],
 )
 def test_tune_family_bad_input(tmp_path, capsys, extra, field):

@@ -54,6 +54,12 @@ def add_tune(sub) -> None:
         "franka_ros2 | crisp | cartesian_impedance_controller (default: nsi_jax's own law)",
     )
     s.add_argument(
+        "--family-options",
+        default=None,
+        help="the family's law options as a YAML mapping, e.g. '{nullspace_projector: dynamic, "
+        "max_delta_tau_Nm: 0.5}' (nsi_jax.families.OPTIONS; default: the package's defaults)",
+    )
+    s.add_argument(
         "--freeze",
         default="",
         help="comma-separated groups to keep fixed: task_stiffness, task_damping, "
@@ -89,6 +95,7 @@ def _check_args(args) -> None:
         raise ConfigError(f"--family: unknown {family!r}; choose one of {list(FAMILIES)}")
     if family is not None and args.param != "diagonal":
         raise ConfigError(f"--param: --family {family} holds diagonal gains; use --param diagonal")
+    _family_options_arg(args)
     if args.mode not in ("reverse", "forward"):
         raise ConfigError(f"--mode: 'reverse' or 'forward', got {args.mode!r}")
     try:
@@ -114,6 +121,30 @@ def _check_args(args) -> None:
             )
     else:
         base._check_out_dir(out, args.overwrite, create=False)
+
+
+def _family_options_arg(args) -> dict:
+    """The mapping of ``--family-options`` (YAML text), {} when absent; needs --family."""
+    import yaml
+
+    from nsi_jax.errors import ConfigError
+
+    text = getattr(args, "family_options", None)
+    if text is None:
+        return {}
+    if getattr(args, "family", None) is None:
+        raise ConfigError("--family-options: needs --family (the options are a family's)")
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"--family-options: not YAML ({str(e).splitlines()[0]})") from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"--family-options: expected a mapping like '{{key: value}}', got {text!r}"
+        )
+    return data
 
 
 def _tune(args: argparse.Namespace) -> int:
@@ -154,7 +185,10 @@ def _tune(args: argparse.Namespace) -> int:
     if family is not None:
         from nsi_jax import families
 
-        family_options = families.resolve_options(family)
+        try:
+            family_options = families.resolve_options(family, _family_options_arg(args))
+        except ConfigError as e:
+            raise ConfigError(f"--family-options: {e}") from e
         config = families.family_config(family, family_options)
     if family is not None and args.gains is None:
         start = families.family_default_gains(family, robot)[0]
