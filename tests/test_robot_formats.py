@@ -623,3 +623,20 @@ def test_help_imports_no_jax():
     )
     assert r.returncode == 0, r.stderr
     assert "--strict" in r.stdout and "--clip" in r.stdout
+
+
+def test_crisp_dynamic_projector_regularization_key(panda):
+    """With crisp's dynamic projector, λ is crisp's operational_space_regularization (its
+    nullspace.regularization, bounded to [1e-6, 1e-4], belongs to the kinematic projector):
+    a crisp-family gain set converted back to crisp keeps λ under the right key."""
+    gains, _ = nsi_jax.families.family_default_gains("crisp", panda)
+    options = {"nullspace_projector": "dynamic", "pinv_damping": 0.01}
+    rsg, _, _ = rf.convert(gains, panda, "crisp", source_family="crisp", source_options=options)
+    params = rsg.extra["params"]
+    assert params["nullspace.projector_type"] == "dynamic"
+    assert params["operational_space_regularization"] == pytest.approx(0.01)
+    assert "nullspace.regularization" not in params
+    kin = {"nullspace_projector": "kinematic", "pinv_damping": 1e-5}
+    rsg, _, _ = rf.convert(gains, panda, "crisp", source_family="crisp", source_options=kin)
+    assert rsg.extra["params"]["nullspace.regularization"] == pytest.approx(1e-5)
+    assert "operational_space_regularization" not in rsg.extra["params"]

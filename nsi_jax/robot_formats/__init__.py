@@ -55,8 +55,13 @@ def format_module(family: str) -> ModuleType:
     return importlib.import_module(f"{__name__}.{family}")
 
 
-def _without_projector(options: Mapping | None) -> dict:
-    return {k: v for k, v in (options or {}).items() if k != "nullspace_projector"}
+def _options_params(mod: ModuleType, options: Mapping | None) -> tuple[dict, list[str]]:
+    """The format's parameters of the law options, except the projector type, which
+    ``from_law`` writes from the law; the projector still decides where λ goes (crisp:
+    ``operational_space_regularization`` for the dynamic projector)."""
+    opts = dict(options or {})
+    projector = opts.pop("nullspace_projector", None)
+    return mod.options_to_params(opts, projector=projector)
 
 
 def from_params(params: Mapping, family: str, robot, where: str = "parameters"):
@@ -101,7 +106,7 @@ def to_params(rsg: RobotSideGains, robot) -> tuple[dict, list[str], list[str]]:
             return base, [], []
     law = law_at_posture(rsg.gains, robot, rsg.family, rsg.options)
     params, changes, notes = mod.from_law(law, robot)
-    opts, ch = mod.options_to_params(_without_projector(rsg.options))
+    opts, ch = _options_params(mod, rsg.options)
     gain_like = set(mod.known_keys(robot))
     kept = {k: v for k, v in base.items() if k not in gain_like}
     return {**kept, **params, **opts}, changes + ch, notes
@@ -127,7 +132,7 @@ def convert(
     gains.validate(robot.n)
     law = law_at_posture(gains, robot, source_family, source_options, posture)
     params, changes, notes = mod.from_law(law, robot)
-    opts, ch = mod.options_to_params(_without_projector(source_options))
+    opts, ch = _options_params(mod, source_options)
     params = {**params, **opts}
     fam_gains, options = mod.from_params(params, robot, f"{family} parameters")
     rsg = RobotSideGains(

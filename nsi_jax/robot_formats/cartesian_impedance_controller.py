@@ -121,7 +121,7 @@ def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
     return params, changes, notes
 
 
-def options_to_params(options: dict) -> tuple[dict, list[str]]:
+def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
     out: dict = {}
     changes: list[str] = []
     for key, value in options.items():

@@ -161,11 +161,13 @@ def rel_ok(a, b) -> bool:
     return bool(np.all(np.abs(a - b) / den <= 1e-6))
 
 
-def options_to_params(options: dict) -> tuple[dict, list[str]]:
+def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
     """crisp parameters of the law options (:data:`nsi_jax.families.OPTIONS`)."""
     out: dict = {}
     changes: list[str] = []
-    projector = options.get("nullspace_projector", "kinematic")
+    # the projector decides which regularization key λ goes to; it is written by from_law
+    # (from the law), so callers pass it here separately from the options
+    projector = projector or options.get("nullspace_projector", "kinematic")
     for key, value in options.items():
         if key == "nullspace_projector":
             out["nullspace.projector_type"] = value

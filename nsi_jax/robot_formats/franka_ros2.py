@@ -106,7 +106,7 @@ def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
     return params, changes, notes
 
 
-def options_to_params(options: dict) -> tuple[dict, list[str]]:
+def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
     """franka_ros2 has none of the law options as parameters (fixed in the controller)."""
     changes = [
         f"option {k} = {v!r} is not a franka_ros2 parameter (fixed in the controller); dropped"
