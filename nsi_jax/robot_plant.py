@@ -396,14 +396,18 @@ def _read_spec(xml: Path, meshes: str) -> tuple[mujoco.MjSpec, mujoco.MjModel, i
             mesh, p = missing[0]
             more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
             raise RobotFileNotFoundError(
-                f"mesh {mesh.name!r} of '{xml}': file '{p}' not found{more}; put the mesh files "
+                f"mesh {mesh.name or p.stem!r} of '{xml}': file '{p}' not found{more}; put the "
+                "mesh files "
                 "there, or load without them: load_robot(..., meshes='drop') / --drop-meshes "
                 "(drops the geoms that use meshes)"
             )
     try:
         orig = spec.compile()
     except ValueError as e:
-        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}") from e
+        hint = ""
+        if "Error opening file" in str(e):
+            hint = " (a file the model names is missing: check its paths, meshdir and texturedir)"
+        raise RobotModelError(f"MuJoCo could not load MJCF '{xml}': {e}{hint}") from e
     return spec, orig, dropped, warnings
 
 

@@ -353,6 +353,16 @@ def test_dropped_meshes_warn_about_bodies_without_inertial(tmp_path):
     assert w.startswith("body 'link7' has no <inertial> and lost 2 mesh geom(s)")
 
 
+def test_sensors_are_removed(tmp_path):
+    sensors = (
+        '<sensor><jointpos joint="finger_joint1"/><actuatorfrc actuator="actuator1"/>'
+        '<tendonpos tendon="split"/></sensor>\n  <actuator>'
+    )
+    p = _write_variant(tmp_path, HAND, lambda s: s.replace("<actuator>", sensors, 1))
+    r = nsi_jax.load_robot(p, ee="hand")
+    assert r.mj_model.nsensor == 0 and "3 sensor(s)" in r.report.removed
+
+
 def test_joint_list_not_a_chain():
     joints = [f"joint{i}" for i in range(1, 7)] + ["finger_joint1"]
     with pytest.raises(RobotModelError, match=r"'finger_joint1' is not on the chain.*not a chain"):
