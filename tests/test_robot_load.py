@@ -225,6 +225,30 @@ def test_joints_override_holds_the_rest():
     assert name == "joint_7" and value == pytest.approx((1.57079633,))
 
 
+def test_held_hinge_with_anchor_offset_and_ref(tmp_path):
+    """Welding bakes the held joint's full transform (anchor off the body origin, ref != 0)."""
+    p = _write_variant(
+        tmp_path,
+        GEN3,
+        lambda s: s.replace(
+            '<joint name="joint_7"', '<joint name="joint_7" pos="0.01 0.02 0" ref="0.3"'
+        ),
+    )
+    r = nsi_jax.load_robot(p, ee="pinch_site", joints=[f"joint_{i}" for i in range(1, 7)])
+    orig, home = _original(p)
+    dofs = np.arange(6)
+    s, site = orig.site("pinch_site").id, r.ee_site_id
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        q = r.q0 + rng.uniform(-0.5, 0.5, 6)
+        qpos = home.copy()
+        qpos[:6] = q
+        want = _c_terms(orig, qpos, dofs, int(orig.site_bodyid[s]), lambda d: d.site_xpos[s].copy())
+        got = _c_terms(r.mj_model, q, dofs, r.ee_body_id, lambda d: d.site_xpos[site].copy())
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=TOL)
+
+
 # --------------------------------------------------------------------------- closed loop
 
 CLOSED_LOOP_EPISODES = 16  # one compiled program per fixture; the README quotes 256 via the CLI
