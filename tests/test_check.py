@@ -225,3 +225,53 @@ def test_check_record_stores_the_margins(panda, recorded_file, tmp_path, capsys,
     header = exported.read_text()
     assert "# robustness margins (nsi-jax check" in header
     assert f"extra delay: {margins['extra_delay_steps']} steps" in header
+
+
+def test_check_of_an_exported_franka_file_reproduces_the_family_figures(
+    panda, tmp_path, capsys, monkeypatch
+):
+    """The chain `tune --family franka_ros2` → `export --format franka_ros2` → `check`: the
+    canonical file carries the franka-law held-out figures the way `tune --family` records
+    them (Tuner.evaluate of a franka_ros2 problem; the gradient part of a tune is tested in
+    test_tuning), the export holds the gains exactly, and check — running franka_ros2's law
+    from the exported file alone — reproduces the recorded figures on the same episodes."""
+    from nsi_jax import families
+
+    monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))  # check reuses the programs
+    family = "franka_ros2"
+    options = families.resolve_options(family, {})
+    param = Parameterization.for_robot(panda, family=family)
+    problem = ob.make_problem(panda, param, SPEC, config=families.family_config(family, options))
+    tuner = Tuner(problem, SETTINGS)
+    gains0 = families.family_default_gains(family, panda)[0]
+    theta = jax.tree.map(jnp.asarray, param.init_theta(gains0))
+    loss, res = tuner.evaluate(theta)
+    prov = {
+        "tool": "nsi-jax tune",
+        "heldout_seed": SETTINGS.heldout_seed,
+        "settings": SETTINGS.to_dict(),
+        "spec": SPEC.to_dict(),
+        "objective": problem.objective.to_dict(),
+        "family": family,
+        "family_options": options,
+        "heldout": {"after": report.summary(loss, res.metrics)},
+    }
+    canonical = tmp_path / "gains.yaml"
+    save_gains(canonical, tuner.gains(theta), panda, meta=json.loads(json.dumps(prov)))
+    exported = tmp_path / "franka.yaml"
+    assert main(["export", str(canonical), "--format", family, "-o", str(exported)]) == 0
+    assert "changes: none" in exported.read_text()
+    capsys.readouterr()
+    doc_path = tmp_path / "check.json"
+    args = ["check", str(exported), "--format", family, "--no-margins", "--json", str(doc_path)]
+    assert main(args) == 0
+    out = capsys.readouterr()
+    assert "law: franka_ros2" in out.out and "DIFFERS" not in out.out, out.out
+    doc = json.loads(doc_path.read_text())
+    assert doc["law"] == family and all(r["ok"] for r in doc["comparison"])
+    # the same gains under nsi_jax's own law give other figures: check would notice
+    src = chk.load_source(canonical, panda)
+    own = dataclasses.replace(src, config=chk.ControllerConfig(), family=None)
+    now, res2, losses = chk.evaluate(panda, own, chk.heldout_setup(src.provenance))
+    rows = chk.compare(prov["heldout"]["after"], now, res2.metrics, losses)
+    assert not all(r["ok"] for r in rows)
