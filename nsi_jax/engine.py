@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import cache, metrics, nullspace, physics, rotations
+from . import cache, distributed, metrics, nullspace, physics, rotations
 from . import linalg as la
 from ._mjx import mjx
 from .controller import ControllerConfig, ControllerState, joint_velocity_for_feedforward, law
@@ -394,14 +394,30 @@ def simulate(
     chunk = -(-chunk // ndev) * ndev
     if program_dir == "auto":
         program_dir = cache.program_dir()
-    program_dir = None if program_dir is None else Path(program_dir)
+    # several processes: the serialized-program cache is bypassed (traced here; JAX's
+    # persistent XLA cache still serves), see nsi_jax.distributed
+    multi = jax.process_count() > 1
+    program_dir = None if program_dir is None or multi else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
     sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec("episodes"))
+    if multi:
+        gains = distributed.replicate(gains, mesh)
     outs, eps_all = [], []
     for start in range(0, n_episodes, chunk):
         count = min(chunk, n_episodes - start)
         # padded chunk: the extra episodes are dropped below
+        if multi:  # global arrays: each process samples the episodes of its own devices
+            eps = distributed.shard_from_local(
+                lambda a, b, s=start: sample_chunk(key, jnp.arange(s + a, s + b)), chunk, sharding
+            )
+            out = distributed.run_together(fn.fn, gains, eps)
+            out, eps_host = distributed.gather((out, eps), mesh)
+            outs.append(jax.tree.map(lambda x, c=count: x[:c], out))
+            eps_all.append(jax.tree.map(lambda x, c=count: x[:c], eps_host))
+            if progress is not None:
+                progress(start + count, n_episodes)
+            continue
         eps = sample_chunk(key, jnp.arange(start, start + chunk))
         if sharding is not None:
             eps = jax.device_put(eps, sharding)

@@ -17,3 +17,8 @@ class RobotFileNotFoundError(RobotModelError, FileNotFoundError):
 
 class ConfigError(NsiJaxError, ValueError):
     """A configuration value (gains, spec, option) is invalid; the message names the field."""
+
+
+class DistributedError(NsiJaxError, RuntimeError):
+    """A multi-process run cannot start or go on (coordinator unreachable, a process failed);
+    the message names the option (``--coordinator``, ...) and what to check."""

@@ -154,12 +154,15 @@ def _cast_floats(tree: Any, dtype: Any) -> Any:
 
 
 def _put_model(mj_model: mujoco.MjModel, dtype: Any) -> mjx.Model:
-    return _cast_floats(mjx.put_model(mj_model), dtype)
+    # this process's first device (MJX's default, jax.devices()[0], belongs to process 0 in a
+    # jax.distributed run; on one process they are the same device)
+    return _cast_floats(mjx.put_model(mj_model, device=jax.local_devices()[0]), dtype)
 
 
 def _make_data(model: mjx.Model) -> mjx.Data:
     """Zero data in the model's dtype (``mjx.make_data`` follows the x64 flag instead)."""
-    return _cast_floats(mjx.make_data(model), model.opt.timestep.dtype)
+    data = mjx.make_data(model, device=jax.local_devices()[0])
+    return _cast_floats(data, model.opt.timestep.dtype)
 
 
 def _resolve(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from nsi_jax import cache, engine
+from nsi_jax import cache, distributed, engine
 from nsi_jax.errors import ConfigError, NsiJaxError
 from nsi_jax.program_cache import CachedProgram
 from nsi_jax.report import atomic_write
@@ -113,6 +113,16 @@ def _digest(doc: Any) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def place(tree):
+    """Host or device values as the tuning programs take them: committed to the first
+    device; with several processes (jax.distributed), replicated on every device of every
+    process (global arrays)."""
+    if jax.process_count() > 1:
+        mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("episodes",))
+        return distributed.replicate(tree, mesh)
+    return jax.device_put(tree, jax.devices()[0])
+
+
 # -- checkpoints ---------------------------------------------------------------------------
 
 
@@ -158,7 +168,7 @@ def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> Tune
     treedef = jax.tree.structure((template.theta, template.opt_state, template.best_theta))
     if len(leaves) != treedef.num_leaves:
         raise ConfigError(f"--resume: checkpoint '{path}' does not match this parameterization")
-    theta, opt_state, best = jax.device_put(jax.tree.unflatten(treedef, leaves), jax.devices()[0])
+    theta, opt_state, best = place(jax.tree.unflatten(treedef, leaves))
     return TuneState(
         theta=theta,
         opt_state=opt_state,
@@ -196,6 +206,11 @@ class Tuner:
         self.settings = settings
         self.opt = optimizer(settings)
         self.program_dir = cache.program_dir() if program_dir == "auto" else program_dir
+        # several processes (jax.distributed): every device of every process; episodes are
+        # global arrays, θ is replicated, the serialized-program cache is bypassed
+        self.multiprocess = jax.process_count() > 1
+        if self.multiprocess:
+            self.program_dir = None
         devices = jax.devices()
         self.ndev = len(devices)
         if settings.batch % self.ndev:
@@ -232,13 +247,23 @@ class Tuner:
         return self._to_gains(theta)
 
     def minibatch(self, step: int):
-        eps = self.sample(jax.random.fold_in(self.train_key, step), jnp.arange(self.settings.batch))
+        key = jax.random.fold_in(self.train_key, step)
+        if self.multiprocess:  # each process samples the episodes of its own devices
+            return distributed.shard_from_local(
+                lambda a, b: self.sample(key, jnp.arange(a, b)), self.settings.batch, self.sharding
+            )
+        eps = self.sample(key, jnp.arange(self.settings.batch))
         if self.sharding is not None:
             eps = jax.device_put(eps, self.sharding)
         return eps
 
     def gradient(self, theta, step: int):
         valid = jnp.ones(self.settings.batch, bool)
+        if self.multiprocess:  # the minibatch reduction spans the processes: start together
+            valid = place(valid)
+            return distributed.run_together(
+                self.grad_program.fn, theta, self.minibatch(step), valid
+            )
         return self.grad_program(theta, self.minibatch(step), valid)
 
     def evaluate(self, theta) -> tuple[float, Any]:
@@ -261,10 +286,13 @@ class Tuner:
     def initial_state(self, theta0) -> TuneState:
         # committed to the device, like what the jitted update returns: the gradient program is
         # then called with the same argument placement at every step (one compile, not two)
-        theta0 = jax.device_put(jax.tree.map(jnp.asarray, theta0), jax.devices()[0])
+        theta0 = place(jax.tree.map(jnp.asarray, theta0))
+        opt_state = self.opt.init(theta0)
+        if self.multiprocess:  # every leaf a global array (the step count too)
+            opt_state = place(opt_state)
         return TuneState(
             theta=theta0,
-            opt_state=self.opt.init(theta0),
+            opt_state=opt_state,
             step=0,
             best_theta=theta0,
             best_loss=math.inf,
@@ -283,6 +311,8 @@ class Tuner:
         """Run from ``state`` to ``settings.steps``; returns the final state (best θ inside)."""
         s = self.settings
         fp = fingerprint(self.problem, s)
+        if self.multiprocess and not distributed.is_writer():
+            checkpoint = None  # process 0 writes the checkpoints
         t_start = time.perf_counter() - state.wall_s
         if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
             loss, _ = self.evaluate(state.theta)
