@@ -235,7 +235,12 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
     if args.chunk_size < 1:
         raise ConfigError(f"--chunk-size: must be >= 1, got {args.chunk_size}")
     out = Path(args.out).expanduser()
-    _check_out_dir(out, args.overwrite, create=False)  # created once the inputs are valid
+    from nsi_jax import distributed
+
+    dist = distributed.spec_from_args(args)  # several processes: only process 0 writes
+    writer = dist is None or dist.process_id == 0
+    if writer:
+        _check_out_dir(out, args.overwrite, create=False)  # created once the inputs are valid
     if args.spec is not None and not Path(args.spec).is_file():
         raise ConfigError(f"--spec: {Path(args.spec)}: file not found")
     if args.gains is not None and not Path(args.gains).expanduser().is_file():
@@ -248,6 +253,9 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         from nsi_jax.episodes import EpisodeSpec
         from nsi_jax.gains_io import gains_to_dict
         from nsi_jax.metrics import aggregate
+    if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
+        distributed.setup(dist)
+        writer = distributed.is_writer()
     if args.timings:
         phases.listen_to_jax()
     # before anything compiles, so every compile of this run can use (and fill) the cache
@@ -256,17 +264,19 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         robot = _load_robot(args.robot)
     spec = load_spec_arg(args, robot, EpisodeSpec())
     gains = load_gains_arg(args, robot)
-    _check_out_dir(out, args.overwrite)
+    if writer:
+        _check_out_dir(out, args.overwrite)
 
     steps = spec.timing.steps
     print(
         f"nsi-jax simulate: robot={robot.name} episodes={args.episodes} "
         f"duration={spec.timing.duration_s:g} s ({steps} steps of "
         f"{spec.timing.control_dt_s * 1e3:g} ms) chunk={min(args.chunk_size, args.episodes)} "
-        f"seed={args.seed} devices={len(jax.devices())} cache={cache or 'off'}",
+        f"seed={args.seed} devices={len(jax.devices())} cache={cache or 'off'}"
+        + (f" process {jax.process_index()} of {jax.process_count()}" if dist else ""),
         flush=True,
     )
-    progress = _Progress(args.episodes, enabled=not args.no_progress)
+    progress = _Progress(args.episodes, enabled=not args.no_progress and writer)
     t0 = time.perf_counter()
     try:
         with phases("simulate"):
@@ -285,6 +295,9 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
     first_s = progress.first_chunk_s or total_s
     rest_eps = args.episodes - progress.first_chunk_episodes
     steady = rest_eps * steps / (total_s - first_s) if rest_eps > 0 and total_s > first_s else None
+    if not writer:  # process 0 writes; this one leaves when it is done
+        distributed.finish(True)
+        return 0
     agg = aggregate(result.metrics)
     print(report.summary_table(agg))
     meta = {
@@ -298,6 +311,7 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         "spec": spec.to_dict(),
         "versions": report.versions(),
         "devices": [str(d) for d in jax.devices()],
+        "processes": jax.process_count(),
         "compilation_cache": str(cache) if cache else None,
         "wall_times_s": {
             "total": total_s,
@@ -306,11 +320,16 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
             "env_steps_per_s_overall": float(np.float64(args.episodes) * steps / total_s),
         },
     }
+    written = False
     try:
         with phases("write"):
             paths = report.write_outputs(result, out, robot, meta)
+        written = True
     except OSError as e:
         raise ConfigError(f"--out: cannot write into '{out}': {e.strerror or e}") from e
+    finally:
+        if dist is not None:  # the other processes wait for this (and fail if it failed)
+            distributed.finish(written)
     rate = f", {steady:,.0f} env-steps/s after it" if steady else ""
     print(
         f"{total_s:.1f} s in all (first chunk incl. compile {first_s:.1f} s{rate}); "
@@ -373,6 +392,13 @@ def _add_robot_file_commands(sub) -> None:
     s.set_defaults(func=_import)
 
 
+def _add_distributed_args(parser) -> None:
+    """--coordinator, --num-processes, --process-id, --distributed-timeout (imports no jax)."""
+    from nsi_jax.distributed import add_cli_args
+
+    add_cli_args(parser)
+
+
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """The parser of the nsi_jax commands; ``extend(subparsers)`` adds more (the installed
     ``nsi-jax`` command is :func:`tuning.cli.main`, which adds ``tune``: nsi_jax never
@@ -390,6 +416,7 @@ def build_parser(extend=None) -> argparse.ArgumentParser:
         "write metrics.json, episodes.csv, envelope.png and by_body.png to --out.",
     )
     add_robot_args(s)
+    _add_distributed_args(s)
     s.add_argument("--episodes", type=int, default=4096, help="number of episodes (4096)")
     s.add_argument(
         "--duration", type=float, default=None, help="episode length [s] (overrides the spec)"

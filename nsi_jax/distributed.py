@@ -195,19 +195,28 @@ def _where(spec: ProcessSpec) -> str:
     return f"{spec.coordinator} ({who}{total})" if who else spec.coordinator
 
 
-def setup_from_args(args: argparse.Namespace) -> ProcessSpec | None:
-    """For a command: the options' :class:`ProcessSpec`, initialized (None: one process).
-    Exits with status 2 and one line when the processes do not all join in time."""
-    spec = spec_from_args(args)
-    if spec is not None:
-        try:
-            initialize(spec)
-        except DistributedTimeout as e:
-            exit_on_timeout(e)
-    return spec
+def setup(spec: ProcessSpec) -> None:
+    """For a command: :func:`initialize`, and on a time-out the one-line error and exit
+    status 2 at once (:func:`exit_on_timeout`); other failures raise DistributedError."""
+    try:
+        initialize(spec)
+    except DistributedTimeout as e:
+        exit_on_timeout(e)
 
 
 # -- who am I ------------------------------------------------------------------------------
+
+
+def started() -> bool:
+    """True once :func:`initialize` (or ``jax.distributed.initialize``) has run in this
+    process; imports nothing."""
+    import sys
+
+    if "jax" not in sys.modules:
+        return False
+    from jax._src import distributed as jax_distributed
+
+    return jax_distributed.global_state.client is not None
 
 
 def process_count() -> int:

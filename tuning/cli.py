@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from nsi_jax import cli as base
+from nsi_jax import distributed
 
 OUTPUTS = ("gains.yaml", "metrics.json", "loss.png", "before_after.png")
 # nsi_jax.families.FAMILIES, spelled out so that argument checks run before jax is imported
@@ -36,6 +37,7 @@ def add_tune(sub) -> None:
     )
     s.add_argument("--robot", default="panda", help="built-in name or model path (panda)")
     s.add_argument("--out", required=True, help="output folder (new or empty; or --resume)")
+    base._add_distributed_args(s)
     s.add_argument("--spec", default=None, help="EpisodeSpec YAML (default: the tuning scenario)")
     s.add_argument("--objective", default=None, help="objective weights YAML (defaults)")
     s.add_argument("--gains", default=None, help="start from these canonical gains (defaults)")
@@ -71,7 +73,7 @@ def add_tune(sub) -> None:
     s.add_argument("--overwrite", action="store_true", help="allow a non-empty --out")
     s.add_argument("--no-cache", action="store_true", help="no caches (trace, compile anew)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
-    s.set_defaults(func=_tune)
+    s.set_defaults(func=_tune_command)
 
 
 def _check_args(args) -> None:
@@ -114,12 +116,13 @@ def _check_args(args) -> None:
         if path is not None and not Path(path).expanduser().is_file():
             raise ConfigError(f"--{name}: file '{path}' not found")
     out = Path(args.out).expanduser()
-    if args.resume:
+    dist = distributed.spec_from_args(args)  # several processes: only process 0 writes
+    if args.resume:  # every process reads the checkpoint (a folder they all see)
         if not (out / "checkpoint.npz").is_file():
             raise ConfigError(
                 f"--resume: no checkpoint at '{out / 'checkpoint.npz'}'; run without --resume"
             )
-    else:
+    elif dist is None or dist.process_id == 0:
         base._check_out_dir(out, args.overwrite, create=False)
 
 
@@ -147,6 +150,19 @@ def _family_options_arg(args) -> dict:
     return data
 
 
+def _tune_command(args: argparse.Namespace) -> int:
+    """``tune``; with several processes, process 0 then tells the others whether it wrote its
+    outputs (they wait for it in :func:`nsi_jax.distributed.finish`)."""
+    ok = False
+    try:
+        rc = _tune(args)
+        ok = rc == 0
+        return rc
+    finally:
+        if distributed.started() and distributed.is_writer():
+            distributed.finish(ok)
+
+
 def _tune(args: argparse.Namespace) -> int:
     _check_args(args)
     t_process = time.perf_counter()
@@ -165,6 +181,10 @@ def _tune(args: argparse.Namespace) -> int:
     from .tuner import CHECKPOINT, TuneInterrupted, Tuner, TuneSettings
 
     out = Path(args.out).expanduser()
+    dist, writer = distributed.spec_from_args(args), True
+    if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
+        distributed.setup(dist)
+        writer = distributed.is_writer()
     cache_root = base.setup_compilation_cache(not args.no_cache)
     robot = base._load_robot(args.robot)
     spec = base.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
@@ -218,7 +238,7 @@ def _tune(args: argparse.Namespace) -> int:
         from .tuner import fingerprint, load_checkpoint
 
         state = load_checkpoint(ckpt, state, fingerprint(problem, settings))
-    else:
+    elif writer:
         base._check_out_dir(out, args.overwrite)
 
     print(
@@ -227,10 +247,11 @@ def _tune(args: argparse.Namespace) -> int:
         + f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
         f"heldout={settings.heldout} horizon={spec.timing.duration_s:g} s "
         f"devices={len(jax.devices())} cache={cache_root or 'off'}"
+        + (f" process {jax.process_index()} of {jax.process_count()}" if dist else "")
         + (f" resuming at step {state.step}" if args.resume else ""),
         flush=True,
     )
-    bar = _bar(settings.steps, state.step, enabled=not args.no_progress)
+    bar = _bar(settings.steps, state.step, enabled=not args.no_progress and writer)
     timings = {"first_step_incl_compile_s": None}
 
     def on_step(st, entry):
@@ -258,6 +279,9 @@ def _tune(args: argparse.Namespace) -> int:
     # held-out before (the start gains) and after (the best θ), same episodes
     loss_before, res_before = tuner.evaluate(theta0)
     loss_after, res_after = tuner.evaluate(state.best_theta)
+    if not writer:  # process 0 writes (then _tune_command tells us); we leave when it is done
+        distributed.finish(True)
+        return 0
     before = report.summary(loss_before, res_before.metrics)
     after = report.summary(loss_after, res_after.metrics)
     print(report.table(before, after))
