@@ -22,6 +22,21 @@ N_EPISODES = 4  # simulate: 4 episodes in one chunk; the gradient: a minibatch o
 SEED = 0
 
 
+def episode_spec():
+    """test_tuning's SPEC: the default tuning scenario on 0.1 s, the push early."""
+    from tuning import objective as ob
+
+    return ob.DEFAULT_SPEC.replace(
+        timing=dataclasses.replace(ob.DEFAULT_SPEC.timing, duration_s=0.1),
+        pushes=dataclasses.replace(
+            ob.DEFAULT_SPEC.pushes,
+            force_N=(20.0, 60.0),
+            onset_s=(0.0, 0.03),
+            duration_s=(0.02, 0.05),
+        ),
+    )
+
+
 def _log(what: str) -> None:
     """A progress line on stderr (the test shows it when a process fails or hangs)."""
     print(f"[worker {os.getpid()}] {time.strftime('%H:%M:%S')} {what}", file=sys.stderr, flush=True)
@@ -42,15 +57,7 @@ def main(argv: list[str]) -> int:
     from tuning.tuner import Tuner, TuneSettings
 
     cache.enable(cache_dir)
-    spec = ob.DEFAULT_SPEC.replace(
-        timing=dataclasses.replace(ob.DEFAULT_SPEC.timing, duration_s=0.1),
-        pushes=dataclasses.replace(
-            ob.DEFAULT_SPEC.pushes,
-            force_N=(20.0, 60.0),
-            onset_s=(0.0, 0.03),
-            duration_s=(0.02, 0.05),
-        ),
-    )
+    spec = episode_spec()
     robot = nsi_jax.load_robot("panda")
     gains = nsi_jax.Gains.default(robot)
     _log("robot loaded")

@@ -1,0 +1,249 @@
+"""Several processes through jax.distributed (issue 13): two processes on 127.0.0.1 (CPU, Gloo,
+one device each) give the single-process ``simulate`` metrics and tuning gradient for the same
+key; the command line runs on two processes with process 0 alone writing; an unreachable
+coordinator fails fast with one line; bad options are refused before JAX starts.
+
+The processes run tests/distributed_worker.py (small: 4 episodes of 0.1 s, test_tuning's
+scenario). They use the suite's cache folder (``$NSI_JAX_TEST_CACHE`` or ``.jax_cache``) so a
+second run of the suite loads the XLA executables instead of compiling them again. Every
+process is started in its own session and killed with its group at the time limit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from conftest import ROOT
+
+from nsi_jax import distributed
+from nsi_jax.errors import ConfigError
+
+WORKER = Path(__file__).resolve().with_name("distributed_worker.py")
+CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+# Wall-clock bound of one group of processes. Cold (empty cache) each process traces and
+# compiles the sharded episode and gradient programs: minutes on 2 busy cores; warm, far less.
+TIMEOUT_S = 900
+# float32 results of the same per-episode programs vectorized over 2 vs 4 episodes and, for
+# the gradient, reduced over the episodes in another order: round-off only (measured: ≤ 2e-6
+# on every metric field, 8e-7 on the gradient), compared as ‖a − b‖ / ‖a‖ per field (an
+# elementwise ratio on entries near zero, e.g. a 1e-6 gradient component, measures nothing).
+REL_TOL = 1e-5
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env["JAX_PLATFORMS"] = "cpu"
+    env.pop("XLA_FLAGS", None)  # one CPU device per process (nsi_jax sets its own flag)
+    env["PYTHONUNBUFFERED"] = "1"
+    env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)  # the command line's caches: the suite's
+    return env
+
+
+def _start(args: list, log: Path) -> tuple[subprocess.Popen, Path]:
+    f = open(log, "w")
+    p = subprocess.Popen(
+        [sys.executable, *map(str, args)],
+        cwd=ROOT,
+        env=_env(),
+        stdout=f,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # its own process group: killed as a whole at the time limit
+    )
+    p._log_file = f
+    return p, log
+
+
+def _wait(procs: list, timeout: float = TIMEOUT_S) -> list[int]:
+    """Return codes of every process; at the time limit, kill every group and fail."""
+    t0 = time.monotonic()
+    try:
+        while any(p.poll() is None for p, _ in procs):
+            if time.monotonic() - t0 > timeout:
+                pytest.fail(f"processes still running after {timeout} s:\n" + _tails(procs))
+            time.sleep(0.5)
+    finally:
+        for p, _ in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            p._log_file.close()
+    return [p.returncode for p, _ in procs]
+
+
+def _tails(procs) -> str:
+    lines = []
+    for p, log in procs:
+        text = [x for x in log.read_text(errors="replace").splitlines() if x.strip()]
+        lines.append(f"--- {log.name} (rc {p.poll()})\n" + "\n".join(text[-15:]))
+    return "\n".join(lines)
+
+
+def _python_module(*args: str) -> list[str]:
+    return ["-m", "tuning.cli", *args]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Single-process and two-process results of the worker (all three at once)."""
+    d = tmp_path_factory.mktemp("distributed")
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = [_start([WORKER, d / "single.npz", CACHE_ROOT], d / "single.log")]
+    for i in (0, 1):
+        args = [WORKER, d / "multi.npz", CACHE_ROOT, coordinator, 2, i]
+        procs.append(_start(args, d / f"multi{i}.log"))
+    rcs = _wait(procs)
+    assert rcs == [0, 0, 0], _tails(procs)
+    with np.load(d / "single.npz") as a, np.load(d / "multi.npz") as b:
+        return dict(a), dict(b)
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(a), 1e-30))
+
+
+def test_two_processes_one_device_each(runs):
+    single, multi = runs
+    assert (int(single["processes"]), int(single["devices"])) == (1, 1)
+    assert (int(multi["processes"]), int(multi["devices"])) == (2, 2)
+
+
+def test_same_episodes_and_metrics_as_one_process(runs):
+    single, multi = runs
+    # episode i is fold_in(key, i) wherever it is sampled: the same numbers, bit for bit
+    np.testing.assert_array_equal(multi["q_init"], single["q_init"])
+    fields = sorted(k for k in single if k.startswith("metric_"))
+    assert len(fields) >= 10
+    for k in fields:
+        assert multi[k].shape == single[k].shape, k
+        assert _rel(single[k], multi[k]) <= REL_TOL, (k, single[k], multi[k])
+
+
+def test_same_gradient_as_one_process(runs):
+    single, multi = runs
+    assert abs(float(multi["loss"]) - float(single["loss"])) <= REL_TOL * abs(float(single["loss"]))
+    keys = sorted(k for k in single if k.startswith("grad_"))
+    g1 = np.concatenate([single[k].ravel() for k in keys])
+    g2 = np.concatenate([multi[k].ravel() for k in keys])
+    assert g1.size == 26 and np.linalg.norm(g1) > 0  # 26 θ of the diagonal Panda parameterization
+    assert _rel(g1, g2) <= REL_TOL, (g1, g2)
+
+
+def test_cli_simulate_on_two_processes_process_0_writes(runs, tmp_path):
+    """The same command on both processes; process 1 is given another --out to show it writes
+    nothing. Its episode program is the worker's (same spec, 4 episodes, chunk 4): cached."""
+    from distributed_worker import episode_spec
+
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text(yaml.safe_dump(episode_spec().to_dict()))
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for i in (0, 1):
+        args = _python_module(
+            "simulate",
+            "--spec",
+            str(spec_file),
+            "--episodes",
+            "4",
+            "--chunk-size",
+            "4",
+            "--no-progress",
+            "--out",
+            str(tmp_path / f"out{i}"),
+            "--coordinator",
+            coordinator,
+            "--num-processes",
+            "2",
+            "--process-id",
+            str(i),
+        )
+        procs.append(_start(args, tmp_path / f"cli{i}.log"))
+    rcs = _wait(procs)
+    assert rcs == [0, 0], _tails(procs)
+    assert not (tmp_path / "out1").exists()
+    doc = json.loads((tmp_path / "out0" / "metrics.json").read_text())
+    assert doc["meta"]["processes"] == 2 and len(doc["meta"]["devices"]) == 2
+    assert doc["aggregate"]["episodes"] == 4
+    assert "wrote" in (tmp_path / "cli0.log").read_text()
+    assert "wrote" not in (tmp_path / "cli1.log").read_text()
+
+
+def test_unreachable_coordinator_fails_fast_with_one_line(tmp_path):
+    coordinator = f"127.0.0.1:{_free_port()}"  # nobody listens there
+    args = _python_module(
+        "simulate",
+        "--out",
+        str(tmp_path / "out"),
+        "--episodes",
+        "2",
+        "--coordinator",
+        coordinator,
+        "--num-processes",
+        "2",
+        "--process-id",
+        "1",
+        "--distributed-timeout",
+        "3",
+    )
+    t0 = time.monotonic()
+    p = subprocess.run(
+        [sys.executable, *args], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120
+    )
+    elapsed = time.monotonic() - t0
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("nsi-jax: error: --coordinator:"), p.stderr
+    assert "not every process joined within 3 s" in lines[0]
+    assert elapsed < 60  # 3 s to join + start-up (imports), far from JAX's own 5-minute wait
+    assert not (tmp_path / "out").exists()
+
+
+def _ns(**kw) -> argparse.Namespace:
+    base = dict(coordinator=None, num_processes=None, process_id=None, distributed_timeout=60.0)
+    return argparse.Namespace(**{**base, **kw})
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (dict(coordinator="localhost"), "--coordinator: expected HOST:PORT"),
+        (dict(coordinator="h:99999", num_processes=2, process_id=0), "expected HOST:PORT"),
+        (dict(coordinator="h:1234"), "also pass --num-processes N and --process-id I"),
+        (dict(coordinator="h:1234", num_processes=2, process_id=2), "--process-id: must be in"),
+        (dict(coordinator="h:1234", num_processes=0, process_id=0), "--num-processes: must be"),
+        (dict(num_processes=2, process_id=0), "also pass --coordinator"),
+        (
+            dict(coordinator="h:1", num_processes=2, process_id=0, distributed_timeout=0),
+            "--distributed-timeout: must be > 0",
+        ),
+    ],
+)
+def test_bad_options_are_refused_before_jax(options, message, monkeypatch):
+    monkeypatch.delenv("JAX_COORDINATOR_ADDRESS", raising=False)
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
+        distributed.spec_from_args(_ns(**options))
+
+
+def test_one_process_needs_no_distributed_start():
+    assert distributed.spec_from_args(_ns()) is None
+    assert distributed.spec_from_args(_ns(coordinator="h:1", num_processes=1, process_id=0)) is None
+    spec = distributed.spec_from_args(_ns(coordinator="auto"))
+    assert spec is not None and spec.coordinator == "auto"
