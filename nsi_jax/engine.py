@@ -379,7 +379,10 @@ def simulate(
       n_episodes: ≥ 1. config: controller options (the spec's sensing section overrides
         saturation and rate limit). chunk_size: episodes per compiled call (memory bound);
         rounded up to a multiple of the device count. decimate: envelope sample period [steps].
-      devices: devices to shard over (default all). progress: callback(done, total).
+      devices: devices to shard over (default all: with several processes
+        (:mod:`nsi_jax.distributed`), every process's; each process then samples the episodes
+        of its own devices and gets every episode's results back). progress: callback(done,
+        total).
       program_dir: folder of serialized programs (:mod:`nsi_jax.program_cache`); "auto" uses
         the one :func:`nsi_jax.cache.enable` turned on (none by default); None traces here.
     """

@@ -31,8 +31,9 @@ from nsi_jax.errors import ConfigError
 
 WORKER = Path(__file__).resolve().with_name("distributed_worker.py")
 CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
-# Wall-clock bound of one group of processes. Cold (empty cache) each process traces and
-# compiles the sharded episode and gradient programs: minutes on 2 busy cores; warm, far less.
+# Wall-clock bound of one group of processes. Each process traces the reverse-mode gradient
+# program (several processes bypass the serialized-program cache): measured 318 s for the
+# three workers together on 2 shared cores with the XLA cache warm, most of it that trace.
 TIMEOUT_S = 900
 # float32 results of the same per-episode programs vectorized over 2 vs 4 episodes and, for
 # the gradient, reduced over the episodes in another order: round-off only (measured: ≤ 2e-6
