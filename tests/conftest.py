@@ -68,3 +68,43 @@ def panda() -> nsi_jax.Robot:
 @pytest.fixture
 def key() -> jax.Array:
     return jax.random.key(0)
+
+
+# -- tuning at test size (shared by test_tuning and test_check: same programs, compiled once) --
+
+CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+
+
+def short_tuning_spec():
+    """The default tuning scenario (delay, noise, rate limit, payload) on a 0.1 s horizon, with
+    the push early so that 100 steps see it."""
+    import dataclasses
+
+    from tuning import objective as ob
+
+    d = ob.DEFAULT_SPEC
+    return d.replace(
+        timing=dataclasses.replace(d.timing, duration_s=0.1),
+        pushes=dataclasses.replace(
+            d.pushes, force_N=(20.0, 60.0), onset_s=(0.0, 0.03), duration_s=(0.02, 0.05)
+        ),
+    )
+
+
+def short_tuning_settings():
+    from tuning.tuner import TuneSettings
+
+    return TuneSettings(steps=4, batch=4, heldout=4, eval_every=2, learning_rate=0.3)
+
+
+@pytest.fixture(scope="module")
+def program_caches():
+    """Serialized programs and XLA executables in CACHE_ROOT (shared with subprocess tests);
+    restores the suite's plain compilation cache afterwards."""
+    from nsi_jax import cache
+
+    cache.enable(CACHE_ROOT)
+    yield CACHE_ROOT
+    cache.disable()
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT))

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import CACHE_ROOT, short_tuning_settings, short_tuning_spec
 
 import nsi_jax
 from nsi_jax import cache
@@ -27,25 +26,15 @@ from tuning import objective as ob
 from tuning import report
 from tuning.cli import main
 from tuning.params import Parameterization
-from tuning.tuner import Tuner, TuneSettings
+from tuning.tuner import Tuner
 
-SPEC = ob.DEFAULT_SPEC.replace(
-    timing=dataclasses.replace(ob.DEFAULT_SPEC.timing, duration_s=0.1),
-    pushes=dataclasses.replace(
-        ob.DEFAULT_SPEC.pushes, force_N=(20.0, 60.0), onset_s=(0.0, 0.03), duration_s=(0.02, 0.05)
-    ),
-)
-SETTINGS = TuneSettings(steps=4, batch=4, heldout=4, eval_every=2, learning_rate=0.3)
-CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+SPEC = short_tuning_spec()  # the tuning tests' scenario and settings: their programs
+SETTINGS = short_tuning_settings()
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _caches():
-    cache.enable(CACHE_ROOT)
+def _caches(program_caches):
     yield
-    cache.disable()
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT))
 
 
 @pytest.fixture(scope="module")

@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
-from conftest import ROOT
+from conftest import CACHE_ROOT, ROOT, short_tuning_settings, short_tuning_spec
 
 import nsi_jax
-from nsi_jax import cache, engine
+from nsi_jax import engine
 from nsi_jax.episodes import EpisodeSpec
 from tuning import objective as ob
 from tuning.params import Parameterization
@@ -34,33 +34,20 @@ from tuning.tuner import (
     CHECKPOINT,
     TuneInterrupted,
     Tuner,
-    TuneSettings,
     fingerprint,
     load_checkpoint,
     save_checkpoint,
 )
 
-# The default scenario (delay, noise, rate limit, payload) on a short horizon, with the push
-# early so that 100 steps see it.
-SPEC = ob.DEFAULT_SPEC.replace(
-    timing=dataclasses.replace(ob.DEFAULT_SPEC.timing, duration_s=0.1),
-    pushes=dataclasses.replace(
-        ob.DEFAULT_SPEC.pushes, force_N=(20.0, 60.0), onset_s=(0.0, 0.03), duration_s=(0.02, 0.05)
-    ),
-)
+SPEC = short_tuning_spec()
 B = 4
-SETTINGS = TuneSettings(steps=4, batch=B, heldout=4, eval_every=2, learning_rate=0.3)
-CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+SETTINGS = short_tuning_settings()
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _caches():
+def _caches(program_caches):
     """Serialized programs and XLA executables shared with the subprocess tests."""
-    cache.enable(CACHE_ROOT)
     yield
-    cache.disable()
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT))
 
 
 @pytest.fixture(scope="module")
