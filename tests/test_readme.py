@@ -148,6 +148,15 @@ def test_command_splitting():
     assert commands(body) == [["x", "--c", "2", "--a", "1", "--b"], ["y"], ["z"], ["w"]]
 
 
+def test_parser_rejects_what_the_readme_must_not_say():
+    """The parse mode is not vacuous: unknown options and bad choices fail it."""
+    parser = nsi_jax_parser()
+    for argv in (["tune", "--out", "x", "--bogus"], ["export", "g.yaml", "--format", "ros1"]):
+        with contextlib.redirect_stderr(io.StringIO()), pytest.raises(SystemExit):
+            parser.parse_args(argv)
+    parser.parse_args(["tune", "--out", "x", "--family", "crisp"])  # and good ones pass
+
+
 def test_parse_blocks_parse():
     parser = nsi_jax_parser()
     seen = 0
