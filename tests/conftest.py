@@ -23,6 +23,21 @@ jax.config.update(
 )
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
+HEAVY_ENV = "NSI_JAX_HEAVY_TESTS"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``heavy`` (executing the notebooks, starting several processes: minutes
+    each, mostly compiling) are skipped unless $NSI_JAX_HEAVY_TESTS=1, so that `pytest -q`
+    stays inside its 20-minute budget on 2 cores; .ci/run runs them in a second step."""
+    if os.environ.get(HEAVY_ENV) == "1":
+        return
+    skip = pytest.mark.skip(reason=f"heavy: set {HEAVY_ENV}=1 to run (.ci/run does)")
+    for item in items:
+        if "heavy" in item.keywords:
+            item.add_marker(skip)
+
+
 # Every robot the general code paths must handle: built-ins plus r = 0 and r = 2 fixtures.
 ROBOT_IDS = ["panda", "iiwa14", "arm6", "panda_rail"]
 

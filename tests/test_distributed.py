@@ -121,12 +121,14 @@ def _rel(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(a), 1e-30))
 
 
+@pytest.mark.heavy  # three processes tracing the gradient program: 5-7 min
 def test_two_processes_one_device_each(runs):
     single, multi = runs
     assert (int(single["processes"]), int(single["devices"])) == (1, 1)
     assert (int(multi["processes"]), int(multi["devices"])) == (2, 2)
 
 
+@pytest.mark.heavy  # three processes tracing the gradient program: 5-7 min
 def test_same_episodes_and_metrics_as_one_process(runs):
     single, multi = runs
     # episode i is fold_in(key, i) wherever it is sampled: the same numbers, bit for bit
@@ -138,6 +140,7 @@ def test_same_episodes_and_metrics_as_one_process(runs):
         assert _rel(single[k], multi[k]) <= REL_TOL, (k, single[k], multi[k])
 
 
+@pytest.mark.heavy  # three processes tracing the gradient program: 5-7 min
 def test_same_gradient_as_one_process(runs):
     single, multi = runs
     assert abs(float(multi["loss"]) - float(single["loss"])) <= REL_TOL * abs(float(single["loss"]))
@@ -148,6 +151,7 @@ def test_same_gradient_as_one_process(runs):
     assert _rel(g1, g2) <= REL_TOL, (g1, g2)
 
 
+@pytest.mark.heavy  # three processes tracing the gradient program: 5-7 min
 def test_cli_simulate_on_two_processes_process_0_writes(runs, tmp_path):
     """The same command on both processes; process 1 is given another --out to show it writes
     nothing. Its episode program is the worker's (same spec, 4 episodes, chunk 4): cached."""

@@ -62,6 +62,7 @@ def test_all_notebooks_present_and_stripped():
             assert not c.outputs and c.execution_count is None, f"{name}: outputs not stripped"
 
 
+@pytest.mark.heavy  # 7-15 min for the four at test size, most of it compiling
 @pytest.mark.parametrize("name", EXPECTED)
 def test_notebook_runs_and_shows_figures(name, tmp_path, capsys):
     nb = nbformat.read(NOTEBOOKS_DIR / name, as_version=4)
