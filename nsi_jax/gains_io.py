@@ -350,6 +350,22 @@ def gains_from_dict(data: Any, robot: Robot) -> Gains:
         raise ConfigError(msg) from None
 
 
+def read_yaml(path: str | Path, what: str = "gains file") -> Any:
+    """The parsed YAML of ``path``; ConfigError ``"<path>: <what> not found"``, ``"cannot
+    read <what>"`` or ``"not valid YAML"`` otherwise (shared by every gains reader)."""
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise ConfigError(f"{p}: {what} not found")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read {what}: {e}") from e
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from e
+
+
 def load_gains(path: str | Path, robot: Robot) -> Gains:
     """Read canonical gains YAML for ``robot`` (see the module docstring for the format).
 
@@ -358,16 +374,7 @@ def load_gains(path: str | Path, robot: Robot) -> Gains:
         with the path and names the field.
     """
     p = Path(path).expanduser()
-    if not p.is_file():
-        raise ConfigError(f"{p}: gains file not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: cannot read gains file: {e}") from e
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from e
+    data = read_yaml(p)
     try:
         return gains_from_dict(data, robot)
     except ConfigError as e:

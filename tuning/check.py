@@ -31,7 +31,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
 from nsi_jax import engine
 from nsi_jax.controller import ControllerConfig
@@ -94,28 +93,28 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
     p = Path(path).expanduser()
     if fmt not in FORMATS:
         raise ConfigError(f"--format: unknown {fmt!r}; choose one of {', '.join(FORMATS)}")
-    if not p.is_file():
-        raise ConfigError(f"{p}: gains file not found")
-    text = p.read_text(encoding="utf-8")
     if fmt == "canonical":
-        from nsi_jax.gains_io import load_gains
+        from nsi_jax.gains_io import gains_from_dict, read_yaml
 
-        gains = load_gains(p, robot)
-        data = yaml.safe_load(text) or {}
-        meta = (data.get("meta") or {}) if isinstance(data, dict) else {}
+        data = read_yaml(p)
+        try:
+            gains = gains_from_dict(data, robot)
+        except ConfigError as e:
+            raise ConfigError(f"{p}: {e}") from e
+        meta = data.get("meta") or {}
         meta = meta if isinstance(meta, dict) else {}
         family, options = canonical_family(meta)
         return CheckSource(p, fmt, gains, _family_law(family, options), family, dict(meta))
     from nsi_jax import robot_formats
 
-    rsg = robot_formats.read(p, fmt, robot)
+    rsg = robot_formats.read(p, fmt, robot)  # file checks and messages are read()'s
     return CheckSource(
         p,
         fmt,
         rsg.gains,
         _family_law(rsg.family, rsg.options),
         rsg.family,
-        read_provenance_line(text),
+        read_provenance_line(p.read_text(encoding="utf-8")),
     )
 
 

@@ -221,15 +221,10 @@ def read(
     mod = format_module(family)
     if robot is not None:
         mod.check_robot(robot)
+    from ..gains_io import read_yaml
+
     p = Path(path).expanduser()
-    if not p.is_file():
-        raise ConfigError(f"{p}: file not found")
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: cannot read: {e}") from e
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from e
+    data = read_yaml(p, "file")
     name, tree = _select(data, str(p), controller_name)
     where = f"{p}: {name}.ros__parameters"
     params = flatten(tree, where)

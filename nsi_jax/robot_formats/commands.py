@@ -32,16 +32,9 @@ def _destination(path: str, force: bool) -> Path:
 
 
 def _read_canonical(path: Path) -> dict:
-    import yaml
+    from ..gains_io import read_yaml
 
-    if not path.is_file():
-        raise ConfigError(f"{path}: gains file not found")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read gains file: {e}") from e
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(e).split())}") from e
+    data = read_yaml(path)
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected the canonical gains mapping (see nsi_jax.gains_io)")
     return dict(data)
