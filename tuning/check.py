@@ -48,9 +48,6 @@ PROVENANCE_PREFIX = "# nsi_jax_provenance: "
 """An exported robot-side file carries the canonical file's provenance on one comment line
 starting with this prefix, as JSON (YAML loaders ignore comments)."""
 
-HELDOUT_SEED_OFFSET = 1_000_003  # = tuning.tuner.TuneSettings.heldout_seed - seed
-DEFAULT_HELDOUT = 64
-
 
 @dataclasses.dataclass(frozen=True)
 class CheckSource:
@@ -150,8 +147,11 @@ def heldout_setup(
     if provenance.get("objective"):
         objective = obj.ObjectiveSpec.from_dict(provenance["objective"])
     settings = provenance.get("settings") or {}
-    rec_seed = provenance.get("heldout_seed", int(settings.get("seed", 0)) + HELDOUT_SEED_OFFSET)
-    rec_episodes = int(settings.get("heldout", DEFAULT_HELDOUT))
+    from .tuner import TuneSettings  # the tuner's defaults and held-out seed rule
+
+    tune = TuneSettings(seed=int(settings.get("seed", 0)))
+    rec_seed = provenance.get("heldout_seed", tune.heldout_seed)
+    rec_episodes = int(settings.get("heldout", tune.heldout))
     seed = rec_seed if seed is None else seed
     episodes = rec_episodes if episodes is None else episodes
     if episodes < 1:
