@@ -72,7 +72,7 @@ def batch(tuner):
 
 @pytest.fixture(scope="module")
 def grad_at_start(tuner, theta0, batch):
-    return tuner.grad_program(theta0, batch, jnp.ones(B, bool))
+    return tuner.minibatch_gradient(theta0, batch, jnp.ones(B, bool))
 
 
 def _flat(tree) -> np.ndarray:
@@ -129,7 +129,7 @@ def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_
     force[0] = np.inf
     force[1] = 5e3 * np.sign(force[1] + 1e-9)
     bad = batch._replace(push_force_world=jnp.asarray(force))
-    out = tuner.grad_program(theta0, bad, jnp.ones(B, bool))
+    out = tuner.minibatch_gradient(theta0, bad, jnp.ones(B, bool))
     print("non-finite episode gradients:", int(out.nonfinite_episodes))
     assert np.isfinite(float(out.loss))
     assert np.all(np.isfinite(_flat(out.grad)))
@@ -140,12 +140,38 @@ def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_
 
     mass = np.array(batch.payload_mass)
     mass[3] = np.nan
-    out = tuner.grad_program(
+    out = tuner.minibatch_gradient(
         theta0, batch._replace(payload_mass=jnp.asarray(mass)), jnp.ones(B, bool)
     )
     print("NaN payload: non-finite episode gradients:", int(out.nonfinite_episodes))
     assert np.isfinite(float(out.loss)) and np.all(np.isfinite(_flat(out.grad)))
     assert float(out.terms.divergence[3]) > 0
+
+
+def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch, grad_at_start):
+    """A CVaR tuner of the same problem reuses the mean tuner's compiled gradient program (same
+    jitted function, same serialized-program key: no second compile), and its minibatch loss
+    and gradient are the mean over the worst ceil(α B) episodes of the per-episode ones
+    (float32, 1e-6 relative: the same numbers summed in another order)."""
+    cvar = dataclasses.replace(problem, risk=ob.parse_risk("cvar:0.5"))
+    t_cvar = Tuner(cvar, SETTINGS)
+    assert t_cvar.grad_program.fn is tuner.grad_program.fn
+    assert t_cvar.grad_program.key_parts == tuner.grad_program.key_parts
+    assert fingerprint(cvar, SETTINGS) != fingerprint(problem, SETTINGS)  # checkpoints differ
+
+    per = tuner.grad_program(theta0, batch)
+    losses = np.asarray(per.loss, np.float64)
+    assert losses.shape == (B,) and len(set(losses.tolist())) == B  # no ties at this batch
+    worst = np.argsort(-losses)[:2]
+    out = t_cvar.minibatch_gradient(theta0, batch, jnp.ones(B, bool))
+    np.testing.assert_allclose(float(out.loss), losses[worst].mean(), rtol=1e-6)
+    want = np.concatenate(
+        [np.asarray(g, np.float64)[worst].mean(0).ravel() for g in jax.tree.leaves(per.grad)]
+    )
+    got = np.concatenate([np.asarray(g, np.float64).ravel() for g in jax.tree.leaves(out.grad)])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+    # and the mean of the same per-episode values is the mean tuner's minibatch gradient
+    np.testing.assert_allclose(float(grad_at_start.loss), losses.mean(), rtol=1e-6)
 
 
 def test_default_scenario_has_an_interior_optimum(panda):
@@ -278,9 +304,9 @@ def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
 
 
 def test_tune_command_outputs_and_resume_byte_identical(tmp_path):
-    """The whole command at a small size; then SIGINT (exit 130, checkpoint) and SIGKILL
-    (between checkpoints) runs resumed with --resume write the same gains.yaml, byte for
-    byte."""
+    """The whole command at a small size; then a run stopped by SIGINT (exit 130, checkpoint),
+    resumed, stopped again by SIGKILL (between checkpoints) and resumed with --resume writes the
+    same gains.yaml, byte for byte."""
     spec = _spec_file(tmp_path)
     a = tmp_path / "a"
     p = _run([*TUNE, "--spec", spec, "--out", str(a)])
@@ -297,17 +323,18 @@ def test_tune_command_outputs_and_resume_byte_identical(tmp_path):
     assert gains["meta"]["settings"]["steps"] == 6
     assert "held-out loss" in p.stdout
 
-    # SIGINT once the step-0 checkpoint exists (mid-run: before or during step 1); SIGKILL
-    # once the step-2 checkpoint exists (between the checkpoints of steps 2 and 4)
-    for sig, min_step, code in ((signal.SIGINT, 0, 130), (signal.SIGKILL, 2, -signal.SIGKILL)):
-        out = tmp_path / f"run_{sig.name}"
-        args = [*TUNE, "--spec", spec, "--out", str(out)]
-        rc = _kill_after_checkpoint(args, sig, min_step)
-        assert rc == code, (sig.name, rc)
-        assert not (out / "gains.yaml").exists()
-        p = _run([*args, "--resume"])
-        assert p.returncode == 0, p.stderr[-3000:]
-        assert (out / "gains.yaml").read_bytes() == (a / "gains.yaml").read_bytes(), sig.name
+    # one run, interrupted twice: SIGINT once the step-0 checkpoint exists (mid-run: before or
+    # during step 1; exit 130, checkpoint written), resumed; that resumed run SIGKILLed once
+    # the step-2 checkpoint exists (between the checkpoints of steps 2 and 4), resumed again
+    out = tmp_path / "interrupted"
+    args = [*TUNE, "--spec", spec, "--out", str(out)]
+    assert _kill_after_checkpoint(args, signal.SIGINT, 0) == 130
+    assert not (out / "gains.yaml").exists()
+    assert _kill_after_checkpoint([*args, "--resume"], signal.SIGKILL, 2) == -signal.SIGKILL
+    assert not (out / "gains.yaml").exists()
+    p = _run([*args, "--resume"])
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert (out / "gains.yaml").read_bytes() == (a / "gains.yaml").read_bytes()
 
 
 @pytest.mark.parametrize(

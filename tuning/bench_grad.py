@@ -45,7 +45,7 @@ CHILD = textwrap.dedent(
     eps = tuner.minibatch(0)
     valid = jnp.ones(args["batch"], bool)
     t1 = time.perf_counter()
-    out = tuner.grad_program(theta, eps, valid)
+    out = tuner.minibatch_gradient(theta, eps, valid)
     jax.block_until_ready(out)
     t2 = time.perf_counter()
     res = {"import_and_setup_s": t1 - t0, "first_gradient_call_s": t2 - t1,
@@ -61,7 +61,7 @@ CHILD = textwrap.dedent(
                 ts.append(time.perf_counter() - a)
             return min(ts)
         res["forward_s"] = best(lambda: fwd(theta, eps, valid))
-        res["gradient_s"] = best(lambda: tuner.grad_program(theta, eps, valid))
+        res["gradient_s"] = best(lambda: tuner.minibatch_gradient(theta, eps, valid))
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print("RESULT " + json.dumps(res))
     """

@@ -16,10 +16,11 @@ Per episode (no per-step histories; everything comes from :class:`nsi_jax.metric
 * w_d (1 − c): a flat penalty for the steps lost to divergence.
 
 The gradient is computed per episode (``vmap`` of ``value_and_grad``; costs the same as the
-gradient of the sum) and combined with the risk weights (∂ aggregate / ∂ loss_i: 1/B for the
-mean, 1/k on the worst k for CVaR). An episode whose gradient is not finite (it blew up inside
-the step) contributes zero and is counted, so one bad episode never turns the minibatch
-gradient into NaN.
+gradient of the sum) by one compiled program that does not depend on the risk measure, then
+combined outside it with the risk weights (∂ aggregate / ∂ loss_i: 1/B for the mean, 1/k on
+the worst k for CVaR): mean and CVaR tuning of the same problem compile the expensive program
+once. An episode whose gradient is not finite (it blew up inside the step) contributes zero
+and is counted, so one bad episode never turns the minibatch gradient into NaN.
 """
 
 from __future__ import annotations
@@ -121,6 +122,16 @@ def episode_loss(m: EpisodeMetrics, objective: ObjectiveSpec, diverge_error_m: f
     return LossTerms(loss, position, rotation, null, effort, saturation, divergence)
 
 
+class EpisodeGrads(NamedTuple):
+    """What the compiled gradient program returns for a minibatch (leading batch axis B):
+    per-episode loss, gradient w.r.t. θ (a θ-shaped tree of (B, ...) leaves) and loss terms.
+    Independent of the risk measure, so mean and CVaR tuning share one compiled program."""
+
+    loss: jax.Array
+    grad: Any
+    terms: LossTerms
+
+
 class GradOutput(NamedTuple):
     """One minibatch: aggregated loss, gradient w.r.t. θ, per-episode terms, bad-gradient
     count (episodes whose own gradient was not finite and was left out)."""
@@ -142,6 +153,11 @@ class Problem:
     config: ControllerConfig = ControllerConfig()
     risk: Risk = Risk("mean")
     decimate: int = 10
+
+    def without_risk(self) -> Problem:
+        """The same problem with the default risk measure: what the per-episode gradient
+        program depends on (risk weighting happens outside it, :func:`combine`)."""
+        return dataclasses.replace(self, risk=Risk("mean"))
 
     def key_parts(self) -> dict[str, Any]:
         """What the traced programs depend on (for the serialized-program cache)."""
@@ -177,8 +193,9 @@ def _tree_all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def value_and_grad_fn(problem: Problem, mode: str = "reverse") -> Callable:
-    """``(θ, episodes (B,), valid (B,) bool) -> GradOutput`` (pure; jit it at the edge).
+def episode_grads_fn(problem: Problem, mode: str = "reverse") -> Callable:
+    """``(θ, episodes (B,)) -> EpisodeGrads``: each episode's loss and gradient (pure; jit it
+    at the edge). The risk measure does not enter: :func:`combine` weights the episodes.
 
     mode: "reverse" (``jax.checkpoint`` around each window of ``decimate`` steps: memory
     bounded by horizon / decimate carries per episode) or "forward" (``jacfwd`` over the free
@@ -199,26 +216,47 @@ def value_and_grad_fn(problem: Problem, mode: str = "reverse") -> Callable:
     else:
 
         def per_episode(theta, ep):
-            (loss, terms), grad = _jacfwd_with_aux(one, theta, ep)
-            return (loss, terms), grad
+            return _jacfwd_with_aux(one, theta, ep)
+
+    def f(theta: Theta, episodes) -> EpisodeGrads:
+        (losses, terms), grads = jax.vmap(per_episode, in_axes=(None, 0))(theta, episodes)
+        return EpisodeGrads(loss=losses, grad=grads, terms=terms)
+
+    return f
+
+
+def combine(per_episode: EpisodeGrads, valid: jax.Array, risk: str | Risk = "mean") -> GradOutput:
+    """The minibatch loss and gradient from per-episode ones (pure).
+
+    The weights are ∂ aggregate / ∂ loss_i (1/B for the mean, 1/k on the worst k for CVaR).
+    Episodes left out by ``valid``, with a non-finite loss, or with a non-finite gradient
+    (counted in ``nonfinite_episodes``) get weight 0 and never reach the sum, so one bad
+    episode cannot turn the minibatch gradient into NaN.
+    """
+    losses, grads = per_episode.loss, per_episode.grad
+    finite = jax.vmap(_tree_all_finite)(grads) & jnp.isfinite(losses)
+    usable = valid & jnp.isfinite(losses)
+    safe_losses = jnp.where(usable, losses, 0.0)
+    value = aggregate(safe_losses, risk, usable)
+    weights = jax.grad(lambda x: aggregate(x, risk, usable))(jax.lax.stop_gradient(safe_losses))
+    weights = jnp.where(finite & valid, weights, 0.0)
+
+    def weighted_sum(g):
+        g = jnp.where(finite.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
+        return jnp.tensordot(weights, g, axes=1)
+
+    grad = jax.tree.map(weighted_sum, grads)
+    bad = jnp.sum((valid & ~finite).astype(jnp.int32))
+    return GradOutput(loss=value, grad=grad, terms=per_episode.terms, nonfinite_episodes=bad)
+
+
+def value_and_grad_fn(problem: Problem, mode: str = "reverse") -> Callable:
+    """``(θ, episodes (B,), valid (B,) bool) -> GradOutput``: :func:`episode_grads_fn`
+    followed by :func:`combine` with the problem's risk (pure; jit it at the edge)."""
+    per_episode = episode_grads_fn(problem, mode)
 
     def f(theta: Theta, episodes, valid: jax.Array) -> GradOutput:
-        (losses, terms), grads = jax.vmap(per_episode, in_axes=(None, 0))(theta, episodes)
-        finite = jax.vmap(_tree_all_finite)(grads) & jnp.isfinite(losses)
-        safe_losses = jnp.where(valid & jnp.isfinite(losses), losses, 0.0)
-        value = aggregate(safe_losses, p.risk, valid & jnp.isfinite(losses))
-        weights = jax.grad(lambda x: aggregate(x, p.risk, valid & jnp.isfinite(losses)))(
-            jax.lax.stop_gradient(safe_losses)
-        )
-        weights = jnp.where(finite & valid, weights, 0.0)
-
-        def combine(g):
-            g = jnp.where(finite.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0)
-            return jnp.tensordot(weights, g, axes=1)
-
-        grad = jax.tree.map(combine, grads)
-        bad = jnp.sum((valid & ~finite).astype(jnp.int32))
-        return GradOutput(loss=value, grad=grad, terms=terms, nonfinite_episodes=bad)
+        return combine(per_episode(theta, episodes), valid, problem.risk)
 
     return f
 
@@ -276,8 +314,20 @@ def heldout_loss(problem: Problem, metrics: EpisodeMetrics) -> tuple[float, Loss
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_value_and_grad(problem: Problem, mode: str = "reverse"):
-    return jax.jit(value_and_grad_fn(problem, mode))
+def _compiled_episode_grads(problem: Problem, mode: str):
+    return jax.jit(episode_grads_fn(problem, mode))
+
+
+def compiled_episode_grads(problem: Problem, mode: str = "reverse"):
+    """The jitted :func:`episode_grads_fn` of ``problem``, one per problem up to its risk
+    measure (a mean and a CVaR tuning of the same problem share it)."""
+    return _compiled_episode_grads(problem.without_risk(), mode)
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_combine(risk: Risk):
+    """The jitted :func:`combine` for one risk measure (tiny: a weighted sum over episodes)."""
+    return jax.jit(functools.partial(combine, risk=risk))
 
 
 def make_problem(

@@ -31,7 +31,7 @@ from nsi_jax.program_cache import CachedProgram
 from nsi_jax.report import atomic_write
 
 from . import adam as adam_lib
-from .objective import Problem, compiled_value_and_grad, heldout_loss
+from .objective import GradOutput, Problem, compiled_combine, compiled_episode_grads, heldout_loss
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
@@ -226,13 +226,17 @@ class Tuner:
             else None
         )
         p = problem
-        parts = dict(p.key_parts(), mode=settings.mode)
+        # the expensive program (per-episode gradients) does not depend on the risk measure:
+        # one serialized entry serves mean and CVaR tuning; the risk weighting is a tiny
+        # program of its own
+        shared = p.without_risk()
         self.grad_program = CachedProgram(
-            compiled_value_and_grad(p, settings.mode),
+            compiled_episode_grads(shared, settings.mode),
             f"grad-{p.robot.name}",
-            parts,
+            dict(shared.key_parts(), mode=settings.mode),
             self.program_dir,
         )
+        self._combine = compiled_combine(p.risk)
         self.sample = engine.sample_program(p.robot, p.spec, self.program_dir)
         self._update = jax.jit(self._update_fn)
         self._to_gains = jax.jit(p.param.to_gains)
@@ -257,14 +261,18 @@ class Tuner:
             eps = jax.device_put(eps, self.sharding)
         return eps
 
-    def gradient(self, theta, step: int):
+    def minibatch_gradient(self, theta, episodes, valid) -> GradOutput:
+        """Loss and gradient of θ on ``episodes`` under the problem's risk measure."""
+        if self.multiprocess:
+            # per-episode gradients stay on each process's devices (no collective); the
+            # weighted sum spans the processes, so it starts together
+            per_episode = self.grad_program.fn(theta, episodes)
+            return distributed.run_together(self._combine, per_episode, place(valid))
+        return self._combine(self.grad_program(theta, episodes), valid)
+
+    def gradient(self, theta, step: int) -> GradOutput:
         valid = jnp.ones(self.settings.batch, bool)
-        if self.multiprocess:  # the minibatch reduction spans the processes: start together
-            valid = place(valid)
-            return distributed.run_together(
-                self.grad_program.fn, theta, self.minibatch(step), valid
-            )
-        return self.grad_program(theta, self.minibatch(step), valid)
+        return self.minibatch_gradient(theta, self.minibatch(step), valid)
 
     def evaluate(self, theta) -> tuple[float, Any]:
         """Held-out loss and the simulation result of θ on the fixed held-out set."""
