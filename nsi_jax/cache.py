@@ -7,7 +7,8 @@ run also skips the Python tracing). ``<root>`` is ``$NSI_JAX_CACHE_DIR`` if set,
 ``$XDG_CACHE_HOME/nsi_jax``, else ``~/.cache/nsi_jax``.
 
 The CLI calls :func:`enable` itself (``--no-cache`` turns it off); from Python, call
-``nsi_jax.cache.enable()`` once, before the first compile, to get the same warm starts.
+``nsi_jax.cache.enable()`` once to get the same warm starts (best before the first compile; a
+later call still takes effect for what compiles after it).
 Deleting the folder is always safe.
 """
 
@@ -34,8 +35,9 @@ def default_cache_dir() -> Path:
     return Path(base).expanduser() / "nsi_jax"
 
 
-def enable(root: str | Path | None = None) -> Path | None:
-    """Turn on both caches under ``root`` (default :func:`default_cache_dir`).
+def enable(root: str | Path | None = None, programs: bool = True) -> Path | None:
+    """Turn on both caches under ``root`` (default :func:`default_cache_dir`); with
+    ``programs=False`` only JAX's (XLA executables), not the serialized programs.
 
     Returns the root in use, or None when the folder cannot be created (the run then goes on
     without caches and says so on stderr).
@@ -50,18 +52,31 @@ def enable(root: str | Path | None = None) -> Path | None:
         print(f"nsi-jax: note: caches off ({root}: {e.strerror or e})", file=sys.stderr)
         disable()
         return None
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", str(root / "xla"))
+    _set_xla_cache(True, root / "xla")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
-    _state["root"] = root
+    _state["root"] = root if programs else None
     return root
+
+
+def _set_xla_cache(on: bool, folder: Path | None = None) -> None:
+    """Point JAX's persistent cache at ``folder`` (or turn it off). JAX reads these settings
+    once, at the first compile of the process; when they change after that, its cache is reset
+    so the change takes effect (otherwise executables would silently go to the old folder, or
+    nowhere)."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
+    jax.config.update("jax_enable_compilation_cache", on)
+    if folder is not None:
+        jax.config.update("jax_compilation_cache_dir", str(folder))
+    if (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir) != before:
+        compilation_cache.reset_cache()
 
 
 def disable() -> None:
     """Turn off the program cache and JAX's persistent compilation cache."""
-    import jax
-
-    jax.config.update("jax_enable_compilation_cache", False)
+    _set_xla_cache(False)
     _state["root"] = None
 
 

@@ -18,9 +18,11 @@ import nsi_jax
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "assets"
 
-jax.config.update(
-    "jax_compilation_cache_dir", os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
-)
+# The suite's XLA executables go where nsi_jax.cache puts them for NSI_JAX_CACHE_DIR=CACHE_ROOT
+# (the subprocess tests and the notebook kernels): a program compiled in this process is then
+# loaded, not compiled again, by every command-line test and notebook that runs it.
+CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT / "xla"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 HEAVY_ENV = "NSI_JAX_HEAVY_TESTS"
@@ -87,8 +89,6 @@ def key() -> jax.Array:
 
 # -- tuning at test size (shared by test_tuning and test_check: same programs, compiled once) --
 
-CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
-
 
 def short_tuning_spec():
     """The default tuning scenario (delay, noise, rate limit, payload) on a 0.1 s horizon, with
@@ -114,12 +114,18 @@ def short_tuning_settings():
 
 @pytest.fixture(scope="module")
 def program_caches():
-    """Serialized programs and XLA executables in CACHE_ROOT (shared with subprocess tests);
-    restores the suite's plain compilation cache afterwards."""
+    """Serialized programs in CACHE_ROOT/programs as well (shared with subprocess tests); the
+    XLA executables stay in CACHE_ROOT/xla, where the whole suite keeps them."""
     from nsi_jax import cache
 
     cache.enable(CACHE_ROOT)
     yield CACHE_ROOT
-    cache.disable()
-    jax.config.update("jax_enable_compilation_cache", True)
-    jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT))
+    suite_xla_cache()
+
+
+def suite_xla_cache() -> None:
+    """Back to the suite's setting: XLA executables in CACHE_ROOT/xla, no serialized programs."""
+    from nsi_jax import cache
+
+    cache.enable(CACHE_ROOT, programs=False)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

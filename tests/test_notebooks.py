@@ -19,7 +19,7 @@ from pathlib import Path
 
 import nbformat
 import pytest
-from conftest import ROOT
+from conftest import CACHE_ROOT, ROOT
 from nbclient import NotebookClient
 
 NOTEBOOKS_DIR = ROOT / "notebooks"
@@ -29,7 +29,7 @@ EXPECTED = (
     "03_gains_for_the_robot.ipynb",
     "04_your_own_arm.ipynb",
 )
-CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+
 CELL_TIMEOUT_S = 900  # one cell compiling a gradient program cold on a loaded 2-core machine
 SHOWS_FIGURE = ("plt.show()", "display(")
 
@@ -62,7 +62,6 @@ def test_all_notebooks_present_and_stripped():
             assert not c.outputs and c.execution_count is None, f"{name}: outputs not stripped"
 
 
-@pytest.mark.heavy  # 7-15 min for the four at test size, most of it compiling
 @pytest.mark.parametrize("name", EXPECTED)
 def test_notebook_runs_and_shows_figures(name, tmp_path, capsys):
     nb = nbformat.read(NOTEBOOKS_DIR / name, as_version=4)

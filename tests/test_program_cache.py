@@ -215,3 +215,26 @@ def test_engine_through_the_cache_is_bit_identical(panda, tmp_path):
         assert np.array_equal(a, b), name
         assert np.array_equal(a, np.asarray(getattr(loaded.metrics, name))), name
     assert np.array_equal(traced.envelope, cached.envelope)
+
+
+def test_enable_after_the_first_compile_takes_effect(tmp_path):
+    """JAX reads its cache settings at the first compile of a process; cache.enable() called
+    after one (a notebook that compiles before enabling, the suite's fixtures switching folders)
+    must still send later executables to the new folder. Fresh process: JAX's cache state is
+    per process."""
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, jax.numpy as jnp\n"
+        "from nsi_jax import cache\n"
+        "jax.config.update('jax_enable_compilation_cache', False)\n"
+        "jax.jit(lambda x: x + 1)(1.0)  # first compile: JAX sets its cache up, switched off\n"
+        f"cache.enable({str(tmp_path)!r})\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0)\n"
+        "jax.jit(lambda x: jnp.sin(x) * 2)(1.0)\n"
+        f"print(len(list(__import__('pathlib').Path({str(tmp_path / 'xla')!r}).iterdir())))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert int(p.stdout.strip().splitlines()[-1]) >= 1, p.stdout

@@ -24,14 +24,13 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import re
 import shlex
 from pathlib import Path
 
 import pytest
 import yaml
-from conftest import CACHE_ROOT, ROOT
+from conftest import CACHE_ROOT, ROOT, suite_xla_cache
 
 README = (ROOT / "README.md").read_text()
 TEST_CMD = "python3 -m venv .venv && . .venv/bin/activate && pip install -e '.[test]' && pytest -q"
@@ -244,11 +243,7 @@ def test_python_blocks_run(monkeypatch):
             if "nsi_jax.terms(" in body:
                 assert "(7, 7) (6, 7)" in out.getvalue()
     finally:
-        cache.disable()
-        import jax
-
-        jax.config.update("jax_enable_compilation_cache", True)
-        jax.config.update("jax_compilation_cache_dir", os.fspath(CACHE_ROOT))
+        suite_xla_cache()
 
 
 def test_ci_runs_readme_test_command():
