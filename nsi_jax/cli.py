@@ -277,6 +277,8 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         flush=True,
     )
     progress = _Progress(args.episodes, enabled=not args.no_progress and writer)
+    if writer:
+        report.preload_plotting()  # the figures are drawn after the run
     t0 = time.perf_counter()
     try:
         with phases("simulate"):

@@ -237,6 +237,22 @@ def episodes_csv(result: SimResult, robot: Robot) -> str:
 # plots
 
 
+def preload_plotting() -> None:
+    """Import matplotlib's figure and Agg canvas in a background thread (about 0.4 s), so a
+    command that writes figures after a run pays it while the run computes, not after it.
+    Safe to call more than once; a failed import surfaces later, where the figure is made."""
+    import threading
+
+    def load():
+        try:
+            import matplotlib.backends.backend_agg
+            import matplotlib.figure  # noqa: F401
+        except Exception:  # the real import, in _figure, reports it
+            pass
+
+    threading.Thread(target=load, name="nsi_jax-preload-matplotlib", daemon=True).start()
+
+
 def _figure(height: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

@@ -5,7 +5,9 @@ Each notebook is executed in a fresh Jupyter kernel (nbclient) at the small size
 caches in the test cache folder (``NSI_JAX_CACHE_DIR``). At that size 02 and 03 use the short
 scenario and sizes of ``tests/test_tuning.py`` and ``tests/test_check.py`` (0.1 s, batch 4, 4
 held out), so the episode and gradient programs they have in common are compiled once per
-suite; the cost is compiling the others (CVaR, franka_ros2's law, the 04 arm, the 01 rollouts).
+suite (the suite's XLA executables and serialized programs live where the kernels look:
+``CACHE_ROOT``); the cost is compiling the others (franka_ros2's law, the 04 arm, the 01
+rollouts). Mean and CVaR tuning in 02 share one gradient program.
 A cell that raises fails the test; every cell that shows a figure must hold an image output.
 The committed notebooks must carry no outputs.
 """

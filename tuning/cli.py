@@ -264,6 +264,9 @@ def _tune(args: argparse.Namespace) -> int:
         bar.set_postfix(post, refresh=False)
         bar.update(1)
 
+    from nsi_jax.report import preload_plotting
+
+    preload_plotting()  # loss.png and before_after.png are drawn after the run
     try:
         state = tuner.run(state, checkpoint=ckpt, on_step=on_step)
     except TuneInterrupted as e:
