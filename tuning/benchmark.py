@@ -120,7 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="episode horizon [s] (the tuning scenario's, 1 s)",
     )
     p.add_argument("--seed", type=int, default=0, help="minibatch seed (0; held-out: +1000003)")
-    p.add_argument("--lr", type=float, default=0.15, help="Adam peak step, θ units (0.15)")
+    p.add_argument(
+        "--lr", type=float, default=None, help="Adam peak step, θ units (the tuner's default)"
+    )
     p.add_argument(
         "--sigma0", type=float, default=1.0, help="CMA-ES σ₀ and random-search spread, θ units (1)"
     )
@@ -170,6 +172,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.batch = defaults.batch
     if args.heldout is None:
         args.heldout = defaults.heldout
+    if args.lr is None:
+        args.lr = defaults.learning_rate
     args.kinds = _csv(args.param, KINDS, "--param")
     args.method_list = _csv(args.methods, METHODS, "--methods")
     for name in ("batch", "heldout"):
