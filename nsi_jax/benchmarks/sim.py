@@ -21,7 +21,7 @@ On the Panda (float32 JAX, float64 numpy), all in this process:
 
 ``--damping unit_mass`` runs (a) and (c) with unit-mass damping instead (same stiffness).
 
-Prints env-steps/s, the ratios a/c (target ≥ 5) and a/b (target ≥ 0.8), then the peak resident
+Prints env-steps/s, the ratios a/c (target ≥ 5) and a/b (target ≥ 0.9), then the peak resident
 memory of ``nsi-jax simulate --episodes 4096 --duration 2`` run in a subprocess (no compilation
 cache, so the compile is included; ``ru_maxrss`` of that child from ``os.wait4``), target
 ≤ 4 GB. Numbers drift on shared machines; compare the ratios of one run.
@@ -208,7 +208,7 @@ def main(argv=None) -> int:
         default="inertia",
         help="damping mode of the gains in (a) and (c) (default: inertia, the default gains)",
     )
-    p.add_argument("--repeats", type=int, default=3, help="warm (a), (b) pairs timed (median)")
+    p.add_argument("--repeats", type=int, default=5, help="warm (a), (b) pairs timed (median)")
     p.add_argument("--memory-episodes", type=int, default=4096)
     p.add_argument("--memory-duration", type=float, default=2.0)
     p.add_argument("--memory-chunk-size", type=int, default=256)
@@ -265,7 +265,7 @@ def main(argv=None) -> int:
     ok = lambda x, t: "ok" if x >= t else "BELOW TARGET"  # noqa: E731
     print(f"a/c  = {ac:6.2f}  (target >= 5)    {ok(ac, 5.0)}")
     print(
-        f"a/b  = {ab:6.2f}  (target >= 0.8)  {ok(ab, 0.8)}  (median of {a.repeats} back-to-back "
+        f"a/b  = {ab:6.2f}  (target >= 0.9)  {ok(ab, 0.9)}  (median of {a.repeats} back-to-back "
         "pairs)"
     )
     if a.damping == "inertia":
