@@ -250,17 +250,6 @@ def combine(per_episode: EpisodeGrads, valid: jax.Array, risk: str | Risk = "mea
     return GradOutput(loss=value, grad=grad, terms=per_episode.terms, nonfinite_episodes=bad)
 
 
-def value_and_grad_fn(problem: Problem, mode: str = "reverse") -> Callable:
-    """``(θ, episodes (B,), valid (B,) bool) -> GradOutput``: :func:`episode_grads_fn`
-    followed by :func:`combine` with the problem's risk (pure; jit it at the edge)."""
-    per_episode = episode_grads_fn(problem, mode)
-
-    def f(theta: Theta, episodes, valid: jax.Array) -> GradOutput:
-        return combine(per_episode(theta, episodes), valid, problem.risk)
-
-    return f
-
-
 def _jacfwd_with_aux(fn, theta, ep):
     """Forward-mode value and gradient of a scalar ``fn(θ, ep) -> (loss, aux)``."""
     leaves, treedef = jax.tree.flatten(theta)
