@@ -276,8 +276,14 @@ def _mode(value: Any, where: str) -> str:
     return value
 
 
-def gains_from_dict(data: Any, robot: Robot) -> Gains:
-    """Validated :class:`Gains` (in ``robot.dtype``) from the canonical mapping."""
+def gains_from_dict(data: Any, robot: Robot, source: str | Path | None = None) -> Gains:
+    """Validated :class:`Gains` (in ``robot.dtype``) from the canonical mapping; with
+    ``source`` (the file it came from) every error message starts with that path."""
+    if source is not None:
+        try:
+            return gains_from_dict(data, robot)
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from e
     n = robot.n
     _check_keys(data, "top level", _TOP_KEYS, (FORMAT_KEY, "robot", "task", "nullspace"))
     version = data[FORMAT_KEY]
@@ -374,8 +380,14 @@ def load_gains(path: str | Path, robot: Robot) -> Gains:
         with the path and names the field.
     """
     p = Path(path).expanduser()
-    data = read_yaml(p)
-    try:
-        return gains_from_dict(data, robot)
-    except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from e
+    return gains_from_dict(read_yaml(p), robot, source=p)
+
+
+def canonical_family(meta: Mapping[str, Any]) -> tuple[str | None, dict[str, Any]]:
+    """The robot-side family a canonical file's gains are in: ``meta.robot_side`` (written by
+    ``nsi-jax import``) or ``meta.family`` / ``meta.family_options`` (``tune --family``);
+    (None, {}) for gains of nsi_jax's own law."""
+    side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else {}
+    family = side.get("family") or meta.get("family")
+    options = side.get("options") or meta.get("family_options") or {}
+    return family, dict(options)

@@ -91,13 +91,10 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
     if fmt not in FORMATS:
         raise ConfigError(f"--format: unknown {fmt!r}; choose one of {', '.join(FORMATS)}")
     if fmt == "canonical":
-        from nsi_jax.gains_io import gains_from_dict, read_yaml
+        from nsi_jax.gains_io import canonical_family, gains_from_dict, read_yaml
 
         data = read_yaml(p)
-        try:
-            gains = gains_from_dict(data, robot)
-        except ConfigError as e:
-            raise ConfigError(f"{p}: {e}") from e
+        gains = gains_from_dict(data, robot, source=p)
         meta = data.get("meta") or {}
         meta = meta if isinstance(meta, dict) else {}
         family, options = canonical_family(meta)
@@ -113,16 +110,6 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
         rsg.family,
         read_provenance_line(p.read_text(encoding="utf-8")),
     )
-
-
-def canonical_family(meta: Mapping[str, Any]) -> tuple[str | None, dict[str, Any]]:
-    """The robot-side family a canonical file's gains are in: ``meta.robot_side`` (written by
-    ``nsi-jax import``) or ``meta.family`` / ``meta.family_options`` (``tune --family``);
-    (None, {}) for gains of nsi_jax's own law."""
-    side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else {}
-    family = side.get("family") or meta.get("family")
-    options = side.get("options") or meta.get("family_options") or {}
-    return family, dict(options)
 
 
 def _family_law(family: str | None, options: Mapping[str, Any]) -> ControllerConfig:

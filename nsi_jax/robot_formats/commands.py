@@ -63,7 +63,7 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
     """``nsi-jax export GAINS --format F -o FILE``; ``load_robot(name)`` is the CLI's cached
     loader (errors name --robot)."""
     import nsi_jax
-    from nsi_jax.gains_io import gains_from_dict
+    from nsi_jax.gains_io import canonical_family, gains_from_dict
 
     from . import convert, format_module, header_lines, write
 
@@ -75,14 +75,10 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
     if not isinstance(robot_name, str):
         raise ConfigError(f"{src}: robot: missing; the canonical file names its robot")
     robot = load_robot(robot_name)
-    try:
-        gains = gains_from_dict(data, robot)
-    except ConfigError as e:
-        raise ConfigError(f"{src}: {e}") from e
+    gains = gains_from_dict(data, robot, source=src)
     meta = data.get("meta") or {}
     side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else None
-    src_family = (side or {}).get("family") or meta.get("family")
-    src_options = dict((side or {}).get("options") or meta.get("family_options") or {})
+    src_family, src_options = canonical_family(meta)
     if side and side.get("family") == args.format:
         from . import RobotSideGains
 
