@@ -18,3 +18,8 @@ for _line in _buf.getvalue().splitlines():
     if not _line.startswith(("Failed to import warp", "Failed to import mujoco_warp")):
         print(_line, file=sys.stdout)
 del _buf
+
+# reverse-mode-friendly forms of MJX's scalar-indexed math helpers (see _mjx_autodiff)
+from . import _mjx_autodiff  # noqa: E402
+
+_mjx_autodiff.install()

@@ -174,9 +174,12 @@ def episode_fn(
 ) -> Callable[[Gains, Episodes], EpisodeOutput]:
     """The pure function simulating ONE episode (vmap it). Static: robot, spec, config.
 
-    ``remat``: wrap each window of ``decimate`` steps in ``jax.checkpoint``, so reverse-mode
-    gradients store one carry per window instead of every step's residuals (memory bounded
-    by the horizon / decimate; each window is recomputed once in the backward pass).
+    ``remat``: wrap each window of ``decimate`` steps, and each step inside it, in
+    ``jax.checkpoint``: reverse-mode gradients store one carry per window (memory bounded by
+    the horizon / decimate), and the backward pass of a window stores one carry per step
+    instead of every step's residuals. Each step is evaluated three times per gradient, yet
+    this is faster than stacking the residuals (Panda, default tuning problem, 256 episodes:
+    gradient 416 -> 343 ms for 20 steps, compile 93 -> 81 s; nested checkpoints, measured).
     """
     T = spec.timing.steps
     n_outer = -(-T // decimate)
@@ -295,12 +298,16 @@ def episode_fn(
             env = jnp.where(counted, jnp.stack([ep_norm, er_norm]), 0.0)
             return (d, cs, buf, tau_m, acc, bad | now_bad, bad_step), env
 
+        # reverse mode keeps one carry per window; the backward pass of a window recomputes it
+        # keeping one carry per step, and each step's backward recomputes that step
+        step_fn = jax.checkpoint(control_step) if remat else control_step
+
         def window(carry, j):
             steps = j * decimate + jnp.arange(decimate, dtype=jnp.int32)
-            carry, env = jax.lax.scan(control_step, carry, steps)
+            carry, env = jax.lax.scan(step_fn, carry, steps)
             return carry, jnp.max(env, axis=0)
 
-        if remat:  # reverse mode keeps one carry per window and recomputes its steps
+        if remat:
             window = jax.checkpoint(window)
 
         buf0 = jnp.tile(g0, (L, 1))

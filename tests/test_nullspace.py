@@ -187,7 +187,9 @@ def test_max_volume_is_best_split(n):
         J, M = random_problem(n, seed=90 + seed)
         J = J * np.logspace(-2, 2, n)[np.random.default_rng(seed).permutation(n)]
         if seed == 2:
-            J[:, n - r - 1] = J[:, 0]  # the default split's J_m is singular
+            # the default split's J_m is singular; the factor keeps the best split unique (with
+            # an exact copy, swapping the two columns ties |det J_S| and rounding picks)
+            J[:, n - r - 1] = 1.25 * J[:, 0]
         S, R, u = best_split(J)
         Z_unit = np.zeros((r, n))
         Z_unit[:, S] = -np.linalg.solve(J[:, S], J[:, R]).T

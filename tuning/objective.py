@@ -197,9 +197,9 @@ def episode_grads_fn(problem: Problem, mode: str = "reverse") -> Callable:
     """``(θ, episodes (B,)) -> EpisodeGrads``: each episode's loss and gradient (pure; jit it
     at the edge). The risk measure does not enter: :func:`combine` weights the episodes.
 
-    mode: "reverse" (``jax.checkpoint`` around each window of ``decimate`` steps: memory
-    bounded by horizon / decimate carries per episode) or "forward" (``jacfwd`` over the free
-    parameters; cheaper only for very few parameters).
+    mode: "reverse" (``jax.checkpoint`` around each window of ``decimate`` steps and each
+    step in it: memory bounded by horizon / decimate carries per episode) or "forward"
+    (``jacfwd`` over the free parameters; cheaper only for very few parameters).
     """
     if mode not in ("reverse", "forward"):
         raise ConfigError(f"mode: 'reverse' or 'forward', got {mode!r}")
