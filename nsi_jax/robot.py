@@ -87,9 +87,6 @@ class Robot:
       path: the MJCF file.
       metadata: the raw ``robot.yaml`` mapping (empty for a bare MJCF).
       report: :class:`~nsi_jax.robot_plant.LoadReport` of how the plant was built.
-      mj_physics: the model ``mjx_model`` is made from: ``mj_model`` itself, or with contacts
-        off ``mj_model`` without its geoms (same dynamics, every body's inertia explicit: MJX
-        computes each geom's pose at every step, which only costs time without contacts).
     """
 
     name: str
@@ -113,7 +110,6 @@ class Robot:
     dof_body: np.ndarray  # (n,) body id of each dof
     data_template: mjx.Data  # a zero mjx.Data matching mjx_model (same dtype)
     report: LoadReport | None = None  # what load_robot understood and changed (robot inspect)
-    mj_physics: mujoco.MjModel | None = None  # None: mj_model
 
     @property
     def r(self) -> int:
@@ -138,7 +134,7 @@ class Robot:
                 "dtype float64 needs 64-bit JAX: wrap the call in `with jax.enable_x64(True):` "
                 "or set JAX_ENABLE_X64=1"
             )
-        m = _put_model(self.mj_model if self.mj_physics is None else self.mj_physics, dtype)
+        m = _put_model(self.mj_model, dtype)
         return dataclasses.replace(self, mjx_model=m, data_template=_make_data(m))
 
     def __repr__(self) -> str:
@@ -332,10 +328,7 @@ def load_robot(
         manipulability_q0=manipulability(mj, site_id, q0),
     )
 
-    physics = mj if plant.physics is None else plant.physics
-    if not joint_limits:
-        physics.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
-    mjx_model = _put_model(physics, jnp.dtype(dtype))
+    mjx_model = _put_model(mj, jnp.dtype(dtype))
     return Robot(
         name=str(meta.get("name", xml.stem)),
         mj_model=mj,
@@ -357,7 +350,6 @@ def load_robot(
         dof_body=np.asarray(mj.dof_bodyid, dtype=np.int64),
         data_template=_make_data(mjx_model),
         report=report,
-        mj_physics=plant.physics,
     )
 
 

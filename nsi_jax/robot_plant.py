@@ -132,7 +132,6 @@ class Plant:
     held_from: str
     actuator_limits: tuple[tuple[float, str] | None, ...]  # per arm joint (value, source)
     report_parts: dict
-    physics: mujoco.MjModel | None = None  # `model` without geoms (None: keep `model`)
 
 
 def _name(m: mujoco.MjModel, obj: int, i: int) -> str:
@@ -543,67 +542,6 @@ def _strip(spec: mujoco.MjSpec, eqs: set[int], tendons: set[int], contacts: bool
     return pairs
 
 
-# Compiled fields that define the plant's dynamics; the geom-free model must match them exactly.
-_DYNAMICS_FIELDS = (
-    "body_mass",
-    "body_ipos",
-    "body_iquat",
-    "body_inertia",
-    "body_pos",
-    "body_quat",
-    "body_parentid",
-    "body_subtreemass",
-    "jnt_type",
-    "jnt_pos",
-    "jnt_axis",
-    "dof_armature",
-    "dof_damping",
-    "dof_frictionloss",
-    "qpos0",
-    "site_pos",
-    "site_quat",
-    "site_bodyid",
-)
-
-
-def _geom_free(spec: mujoco.MjSpec, plant: mujoco.MjModel) -> mujoco.MjModel | None:
-    """The plant without geoms, for simulation when contacts are off.
-
-    Without contacts a geom only costs time: MJX computes every geom's pose at every step (a
-    third to a fifth of the Panda's forward step). Each body's compiled mass, COM and principal
-    inertia are made explicit first, so the dynamics are the same numbers. Returns None (keep
-    the geoms) if MuJoCo rejects the copy or any dynamics field differs.
-    """
-    try:
-        for body in spec.bodies:
-            i = body.id
-            if i <= 0:
-                continue
-            body.explicitinertial = True
-            body.mass = float(plant.body_mass[i])
-            body.ipos = plant.body_ipos[i].copy()
-            body.iquat = plant.body_iquat[i].copy()
-            body.inertia = plant.body_inertia[i].copy()
-            body.fullinertia = np.full(6, np.nan)  # MjSpec's "not given"
-        for g in list(spec.geoms):
-            spec.delete(g)
-        for mesh in list(spec.meshes):
-            spec.delete(mesh)
-        physics = spec.compile()
-    except (ValueError, RuntimeError):
-        return None
-    same = (physics.nbody, physics.nv, physics.nsite) == (plant.nbody, plant.nv, plant.nsite)
-    if not same or physics.ngeom != 0:
-        return None
-    for f in ("timestep", "gravity", "integrator", "disableflags", "enableflags"):
-        if not np.array_equal(getattr(physics.opt, f), getattr(plant.opt, f)):
-            return None
-    for f in _DYNAMICS_FIELDS:
-        if not np.array_equal(getattr(physics, f), getattr(plant, f)):
-            return None
-    return physics
-
-
 def _add_ee_site(
     spec: mujoco.MjSpec, m: mujoco.MjModel, kind: str, ee: str, ee_id: int, offset: np.ndarray
 ) -> str:
@@ -709,7 +647,6 @@ def build_plant(
             "report this model to nsi_jax"
         )
     warnings += _plant_warnings(plant)
-    physics = None if contacts else _geom_free(spec, plant)
     plant_arm_bodies = {int(b) for b in plant.jnt_bodyid}
     moving = [b for b in range(plant.nbody) if _rigid_root(plant, plant_arm_bodies, b) > 0]
     collidable = int(np.sum((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
@@ -746,7 +683,6 @@ def build_plant(
         held_from=held_from,
         actuator_limits=limits,
         report_parts=parts,
-        physics=physics,
     )
 
 

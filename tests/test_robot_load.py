@@ -218,33 +218,6 @@ def test_contacts_off_by_default_kept_on_request():
     assert int(np.sum(kept.mj_model.geom_contype != 0)) == int(np.sum(orig.geom_contype != 0))
 
 
-@pytest.mark.parametrize("case", IDS)
-def test_simulated_model_has_no_geoms_and_the_same_dynamics(case):
-    """With contacts off MJX simulates the plant without its geoms (only time without
-    contacts). The dynamics must be the same numbers: MuJoCo C stepping both models with the
-    same torques gives bit-identical states (every body's inertia was made explicit)."""
-    r = _robot(case)
-    phys = r.mj_physics
-    assert r.mj_model.ngeom > 0 and phys is not None
-    assert phys.ngeom == 0 and r.mjx_model.ngeom == 0
-    states = []
-    for m in (r.mj_model, phys):
-        d = mujoco.MjData(m)
-        d.qpos[:] = r.q0
-        rng = np.random.default_rng(3)
-        for _ in range(200):
-            d.qfrc_applied[:] = rng.uniform(-1, 1, m.nv) * r.torque_limits * 0.2
-            mujoco.mj_step(m, d)
-        states.append(np.concatenate([d.qpos, d.qvel, d.site_xpos.ravel()]))
-    assert np.all(np.isfinite(states[0]))
-    np.testing.assert_array_equal(states[0], states[1])
-
-
-def test_contacts_kept_keep_the_geoms_in_the_simulation():
-    kept = nsi_jax.load_robot(HAND, ee="hand", contacts=True)
-    assert kept.mj_physics is None and kept.mjx_model.ngeom == kept.mj_model.ngeom > 0
-
-
 def test_joints_override_holds_the_rest():
     r = nsi_jax.load_robot(GEN3, ee="pinch_site", joints=[f"joint_{i}" for i in range(1, 7)])
     assert r.n == 6 and r.joint_names[-1] == "joint_6"
