@@ -1,4 +1,4 @@
-"""Reverse-mode-friendly forms of three ``mujoco.mjx`` math helpers, installed at import.
+"""Reverse-mode-friendly derivatives for three ``mujoco.mjx`` math helpers, installed at import.
 
 MJX writes ``quat_to_mat``, ``quat_mul`` and ``matmul_unroll`` with one scalar index per use
 (``q[1, 2]``, ``u[0]``, ``a[i, k]``: 16–27 of them per call). Reverse mode transposes every
@@ -7,10 +7,11 @@ CPU, under a large ``vmap``, those pad sums dominate the backward pass of the ph
 in the Panda's gradient program the ``quat_to_mat`` pads alone were ~18 % of the per-op
 profile, ``quat_mul`` and ``matmul_unroll`` another ~8 %.
 
-The forms here compute the same products and sums, in the same order, from the elements of
-each input taken by ONE ``split`` (whose transpose is one ``concatenate``). Forward values agree
-with MJX's to float rounding (XLA may contract a multiply-add differently), gradients likewise;
-``tests/test_mjx_autodiff.py`` checks both and that the backward graph has no ``pad`` left.
+The installed functions keep MJX's own forward computation (values bit-identical to MJX's) and
+take their derivative (``jax.custom_jvp``) from the forms below, which compute the same
+products and sums from the elements of each input taken by ONE ``split`` (whose transpose is
+one ``concatenate``). ``tests/test_mjx_autodiff.py`` checks the values, the gradients against
+MJX's own autodiff, and that the backward graph has no ``pad`` left.
 
 Installed for the mujoco-mjx version this project pins and tests (others are left untouched,
 so a different MJX never runs code that was not checked against it). Set
@@ -38,8 +39,9 @@ TESTED_MJX_VERSIONS = ("3.17.0",)
 DISABLE_ENV = "NSI_JAX_MJX_ORIGINAL"
 REPLACED = ("quat_to_mat", "quat_mul", "matmul_unroll")
 
-# MJX's own functions, kept for comparison (filled by install()).
+# MJX's own functions, kept for comparison, and what install() put in their place.
 originals: dict = {}
+wrapped: dict = {}
 
 
 def quat_to_mat(q: jax.Array) -> jax.Array:
@@ -88,8 +90,19 @@ def matmul_unroll(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.array(rows)
 
 
+def _values_of(original, derivative):
+    """A function with ``original``'s values and ``derivative``'s JVP (the same function)."""
+    f = jax.custom_jvp(original)
+
+    def jvp(primals, tangents):
+        return original(*primals), jax.jvp(derivative, primals, tangents)[1]
+
+    f.defjvp(jvp)
+    return f
+
+
 def install() -> bool:
-    """Replace MJX's helpers with the forms above (idempotent). Returns whether they are
+    """Give MJX's helpers the derivatives above (idempotent). Returns whether they are
     installed: False for an untested mujoco-mjx version or with ``NSI_JAX_MJX_ORIGINAL=1``."""
     from importlib.metadata import version
 
@@ -100,15 +113,16 @@ def install() -> bool:
     if version("mujoco-mjx") not in TESTED_MJX_VERSIONS:
         return False
     ours = {"quat_to_mat": quat_to_mat, "quat_mul": quat_mul, "matmul_unroll": matmul_unroll}
-    for name, fn in ours.items():
-        current = getattr(mjx_math, name)
-        if current is not fn:
-            originals.setdefault(name, current)
-            setattr(mjx_math, name, fn)
+    for name, derivative in ours.items():
+        if getattr(mjx_math, name) is wrapped.get(name):
+            continue
+        originals[name] = getattr(mjx_math, name)
+        wrapped[name] = _values_of(originals[name], derivative)
+        setattr(mjx_math, name, wrapped[name])
     return True
 
 
 def installed() -> bool:
     from mujoco.mjx._src import math as mjx_math
 
-    return all(getattr(mjx_math, n) is globals()[n] for n in REPLACED)
+    return all(n in wrapped and getattr(mjx_math, n) is wrapped[n] for n in REPLACED)

@@ -1,11 +1,12 @@
-"""nsi_jax._mjx_autodiff: our forms of MJX's quat_to_mat, quat_mul and matmul_unroll.
+"""nsi_jax._mjx_autodiff: MJX's quat_to_mat, quat_mul and matmul_unroll with our derivatives.
 
-They must equal MJX's own (kept in ``_mjx_autodiff.originals``) in value and gradient, and
-their backward graph must be free of the per-index ``pad`` ops they exist to remove.
+The installed functions must give MJX's values bit for bit (they run MJX's own code forward),
+gradients equal to MJX's own autodiff, and a backward graph free of the per-index ``pad`` ops
+they exist to remove.
 
-Tolerances: float64 values and gradients 1e-14 relative to the largest entry (same products
-and sums in the same order; only a contracted multiply-add may differ, ~1 ulp per term of
-at most 3–4 terms); float32 4e-7 relative (a few ulps: 2^-23 ≈ 1.2e-7).
+Gradient tolerances: float64 1e-14 relative to the largest entry (the same products and sums,
+in another association at most: ~1 ulp per term of at most 3–4 terms); float32 4e-7 relative
+(a few ulps: 2^-23 ≈ 1.2e-7).
 """
 
 from __future__ import annotations
@@ -33,14 +34,14 @@ CASES = {
 def test_installed_for_the_pinned_mjx():
     assert ours.installed()
     for name in ours.REPLACED:
-        assert getattr(mjx_math, name) is getattr(ours, name)
-        assert ours.originals[name] is not getattr(ours, name)
+        assert getattr(mjx_math, name) is ours.wrapped[name]
+        assert ours.originals[name].__module__ == "mujoco.mjx._src.math"
 
 
 def test_install_is_idempotent():
-    before = dict(ours.originals)
+    before, fns = dict(ours.originals), dict(ours.wrapped)
     assert ours.install()
-    assert ours.originals == before  # MJX's functions are not replaced by ours as "original"
+    assert ours.originals == before and ours.wrapped == fns  # not wrapped twice
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
@@ -50,11 +51,14 @@ def test_values_and_gradients_equal_mjx(name, dtype):
     tol = 1e-14 if dtype == "float64" else 4e-7
     with jax.enable_x64(dtype == "float64"):
         args = tuple(jnp.asarray(a, dtype) for a in CASES[name](rng))
-        new, old = getattr(ours, name), ours.originals[name]
+        new, old = getattr(mjx_math, name), ours.originals[name]
         v_new = jax.jit(jax.vmap(new))(*args)
         v_old = jax.jit(jax.vmap(old))(*args)
         assert v_new.dtype == jnp.dtype(dtype)
-        np.testing.assert_allclose(v_new, v_old, rtol=0, atol=tol * np.abs(v_old).max())
+        np.testing.assert_array_equal(v_new, v_old)  # MJX's own forward code
+        # the split form the derivative comes from is the same function
+        v_form = jax.jit(jax.vmap(getattr(ours, name)))(*args)
+        np.testing.assert_allclose(v_form, v_old, rtol=0, atol=tol * np.abs(v_old).max())
         # gradient of a generic scalar of the output w.r.t. every input
         w = jnp.asarray(rng.standard_normal(v_old.shape), dtype)
         nargs = tuple(range(len(args)))
@@ -89,7 +93,7 @@ def test_backward_has_no_pads(name):
         return jax.make_jaxpr(jax.grad(scalar, argnums=tuple(range(len(args)))))(*args).jaxpr
 
     old = _primitive_names(grad_jaxpr(ours.originals[name])).count("pad")
-    new = _primitive_names(grad_jaxpr(getattr(ours, name))).count("pad")
+    new = _primitive_names(grad_jaxpr(getattr(mjx_math, name))).count("pad")
     assert old >= 8, f"MJX's {name} no longer has the per-index pads ({old}): re-measure"
     assert new == 0
 
@@ -98,7 +102,7 @@ def test_env_switch_keeps_mjx_original():
     code = (
         "import nsi_jax._mjx; from nsi_jax import _mjx_autodiff as o; "
         "from mujoco.mjx._src import math as m; "
-        "print(o.installed(), m.quat_to_mat.__module__)"
+        "print(o.installed(), type(m.quat_to_mat).__name__)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
@@ -107,4 +111,4 @@ def test_env_switch_keeps_mjx_original():
         env={**__import__("os").environ, ours.DISABLE_ENV: "1"},
         check=True,
     ).stdout.split()
-    assert out == ["False", "mujoco.mjx._src.math"]
+    assert out == ["False", "function"]  # MJX's own (installed: a jax.custom_jvp)
