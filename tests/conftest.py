@@ -58,7 +58,12 @@ def get_robot(robot_id: str, dtype: str = "float32") -> nsi_jax.Robot:
     """Session-wide cache of loaded robots (float64 ones must be used under x64)."""
     key = (robot_id, dtype)
     if key not in _ROBOTS:
-        base = _ROBOTS.get((robot_id, "float32")) or nsi_jax.load_robot(robot_source(robot_id))
+        base = _ROBOTS.get((robot_id, "float32"))
+        if base is None:
+            # outside x64 even when first asked for inside it (a float64 test): loaded under x64
+            # the float32 robot would carry int64 index arrays (another digest, other programs)
+            with jax.enable_x64(False):
+                base = nsi_jax.load_robot(robot_source(robot_id))
         _ROBOTS[(robot_id, "float32")] = base
         if dtype == "float64":
             with jax.enable_x64(True):
