@@ -19,7 +19,7 @@ for _line in _buf.getvalue().splitlines():
         print(_line, file=sys.stdout)
 del _buf
 
-# reverse-mode-friendly forms of MJX's scalar-indexed math helpers (see _mjx_autodiff)
+# cheaper derivatives for MJX's scalar-indexed math helpers, same values (see _mjx_autodiff)
 from . import _mjx_autodiff  # noqa: E402
 
 _mjx_autodiff.install()

@@ -37,7 +37,6 @@ def _elements(x: jax.Array) -> list[jax.Array]:
 
 TESTED_MJX_VERSIONS = ("3.17.0",)
 DISABLE_ENV = "NSI_JAX_MJX_ORIGINAL"
-REPLACED = ("quat_to_mat", "quat_mul", "matmul_unroll")
 
 # MJX's own functions, kept for comparison, and what install() put in their place.
 originals: dict = {}
@@ -90,6 +89,11 @@ def matmul_unroll(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.array(rows)
 
 
+# MJX helper name -> the form its derivative comes from (the one list of what is replaced)
+_DERIVATIVES = {"quat_to_mat": quat_to_mat, "quat_mul": quat_mul, "matmul_unroll": matmul_unroll}
+REPLACED = tuple(_DERIVATIVES)
+
+
 def _values_of(original, derivative):
     """A function with ``original``'s values and ``derivative``'s JVP (the same function)."""
     f = jax.custom_jvp(original)
@@ -112,8 +116,7 @@ def install() -> bool:
         return False
     if version("mujoco-mjx") not in TESTED_MJX_VERSIONS:
         return False
-    ours = {"quat_to_mat": quat_to_mat, "quat_mul": quat_mul, "matmul_unroll": matmul_unroll}
-    for name, derivative in ours.items():
+    for name, derivative in _DERIVATIVES.items():
         if getattr(mjx_math, name) is wrapped.get(name):
             continue
         originals[name] = getattr(mjx_math, name)
