@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from conftest import CACHE_ROOT
+from conftest import CACHE_ROOT, FIXTURES
 
 from nsi_jax import _timings, cli
 from nsi_jax.benchmarks import startup
@@ -177,6 +177,51 @@ def test_info_and_report_import_no_matplotlib():
     assert r["code"] == 0 and "panda" in p.stdout
     assert not r["mpl"] and not r["tqdm"]  # plots import matplotlib; a hidden bar, no tqdm
     assert r["first"]
+
+
+# Imports MJX through nsi_jax (optionally after importing trimesh itself), then puts a model with
+# mesh geoms on the device: which mesh libraries were loaded when, and a digest of the hulls.
+_MESH_PROBE = r"""
+import hashlib, json, sys
+if sys.argv[1] == "trimesh_first":
+    import trimesh
+from nsi_jax._mjx import mjx
+from mujoco.mjx._src import mesh
+after_import = sorted(m for m in ("trimesh", "scipy.spatial") if m in sys.modules)
+import mujoco, numpy as np
+m = mujoco.MjModel.from_xml_path(sys.argv[2])
+hulls = [c for c in mjx.put_model(m)._impl.mesh_convex if c is not None]
+h = hashlib.sha256()
+for hull in hulls:
+    for x in (hull.vert, hull.face, hull.edge):
+        h.update(np.asarray(x).tobytes())
+import scipy.spatial, trimesh
+print("RESULT " + json.dumps({
+    "after_import": after_import,
+    "hulls": len(hulls),
+    "digest": h.hexdigest(),
+    "real": [type(scipy.spatial) is type(sys), type(trimesh) is type(sys),
+             scipy.spatial.ConvexHull.__module__, trimesh.Trimesh.__module__],
+    "mjx_uses_the_real_ones": mesh.spatial.ConvexHull is scipy.spatial.ConvexHull,
+}))
+"""
+
+
+def test_mjx_import_defers_the_mesh_libraries_and_hulls_are_unchanged():
+    """nsi_jax._mjx imports MJX without trimesh and scipy.spatial (0.7 s); a mesh model loads
+    them when it needs them, with the same convex hulls as when trimesh was imported first, and
+    the modules a later ``import`` gives are the real ones."""
+    model = str(FIXTURES / "panda_public" / "panda_hand.xml")
+    deferred = _result(_python(_MESH_PROBE, "deferred", model))
+    first = _result(_python(_MESH_PROBE, "trimesh_first", model))
+    assert deferred["after_import"] == []
+    assert "trimesh" in first["after_import"]  # already imported (with scipy.spatial): kept
+    assert deferred["hulls"] == first["hulls"] >= 1
+    assert deferred["digest"] == first["digest"]
+    for r in (deferred, first):
+        assert r["real"][:2] == [True, True]
+        assert r["real"][2].startswith("scipy.spatial") and r["real"][3].startswith("trimesh")
+        assert r["mjx_uses_the_real_ones"]
 
 
 SIM = ["simulate", "--episodes", "3", "--duration", "0.05", "--chunk-size", "2", "--no-progress"]
