@@ -97,6 +97,45 @@ def setup_compilation_cache(enabled: bool = True) -> Path | None:
     return cache.enable()
 
 
+# options that change no compiled program: left out of the warm-start hint
+_NOT_IN_PROGRAMS = frozenset(
+    {"out", "overwrite", "no_progress", "timings", "seed", "resume", "json", "record"}
+)
+
+
+def program_hint(command: str, args: argparse.Namespace) -> dict:
+    """The command line as the name of its compiled programs (see :func:`warm_start`)."""
+    plain = (str, int, float, bool, type(None), list, tuple)
+    opts = {k: v for k, v in sorted(vars(args).items()) if isinstance(v, plain)}
+    return {"command": command, **{k: v for k, v in opts.items() if k not in _NOT_IN_PROGRAMS}}
+
+
+def warm_start(command: str, args: argparse.Namespace) -> dict | None:
+    """Start loading, in background threads, the compiled programs that the last run of the
+    same command line used (:func:`nsi_jax.program_cache.prefetch`): they load while this run
+    still imports, reads its robot and samples episodes. Each program's first call checks its
+    own key, so a stale hint costs some background work, never a wrong program. Returns the
+    hint to pass to :func:`remember_programs` at the end (None with ``--no-cache``)."""
+    if getattr(args, "no_cache", False):
+        return None
+    from nsi_jax import program_cache
+
+    hint = program_hint(command, args)
+    root = setup_compilation_cache(True)  # the background compiles read JAX's cache too
+    if root is not None:
+        program_cache.prefetch(program_cache.recall(root / "programs", hint))
+    return hint
+
+
+def remember_programs(hint: dict | None) -> None:
+    """Record the programs this run used under ``hint`` (from :func:`warm_start`)."""
+    if hint is None:
+        return
+    from nsi_jax import cache, program_cache
+
+    program_cache.remember(cache.program_dir(), hint)
+
+
 def _load_robot(name: str, **options):
     """load_robot, cached per (name, options) in this process (compiled functions are cached
     per Robot). Without ``options``, the robot options (``--ee``, ``--joints``, ...) of the
@@ -249,6 +288,8 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         import jax
         import numpy as np
 
+        # several processes bypass the program cache (nsi_jax.distributed)
+        hint = warm_start("simulate", args) if dist is None else None
         from nsi_jax import engine, report
         from nsi_jax.episodes import EpisodeSpec
         from nsi_jax.gains_io import gains_to_dict
@@ -332,6 +373,7 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
     finally:
         if dist is not None:  # the other processes wait for this (and fail if it failed)
             distributed.finish(written)
+    remember_programs(hint)
     rate = f", {steady:,.0f} env-steps/s after it" if steady else ""
     print(
         f"{total_s:.1f} s in all (first chunk incl. compile {first_s:.1f} s{rate}); "

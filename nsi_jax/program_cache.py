@@ -7,8 +7,11 @@ everything the trace depends on, and runs that copy when found, tracing and writ
 not. A corrupt, truncated or stale entry is detected (checksum, recorded key ingredients) and
 rebuilt with a :class:`ProgramCacheWarning`; it never fails a run. The deserialized program is
 then compiled through JAX's persistent cache, so a warm start costs a file read and a cache
-load. The program run is the same with and without a cache folder: the exported StableHLO of
-the same jitted function (tests check bit-identical results).
+load; :func:`prefetch` does both in a background thread (XLA releases the GIL while it loads
+an executable) while the command still imports and loads its robot, with :func:`remember` /
+:func:`recall` naming the entries a command line used last time. The program run is the same
+with and without a cache folder: the exported StableHLO of the same jitted function (tests
+check bit-identical results).
 
 Key ingredients: the caller's (e.g. robot model digest, episode spec, controller config, chunk
 size), the input shapes, dtypes, shardings and pytree structure, the device platform and
@@ -25,9 +28,11 @@ import os
 import pickle
 import re
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -156,7 +161,8 @@ class CachedProgram:
       directory: the cache folder; None runs ``fn`` itself (no serialization).
 
     ``last_source`` tells what the latest first call did: ``"loaded"`` (from the folder),
-    ``"exported"`` (traced and written), ``"traced"`` (no folder).
+    ``"exported"`` (traced and written), ``"traced"`` (no folder); ``last_prefetched`` whether
+    that first call found its program loaded by :func:`prefetch`.
     """
 
     def __init__(
@@ -172,6 +178,7 @@ class CachedProgram:
         self.directory = None if directory is None else Path(directory)
         self._compiled: dict[str, Callable] = {}
         self.last_source: str | None = None
+        self.last_prefetched = False
 
     # -- keys ------------------------------------------------------------------------------
     def ingredients(self, args: tuple) -> dict[str, Any]:
@@ -209,20 +216,19 @@ class CachedProgram:
 
     def _load_or_export(self, args, ingredients, digest) -> Callable:
         path = self.path_for(digest)
-        entry = None
-        if path.exists():
+        entry, compiled = _take_prefetched(path, ingredients)
+        self.last_prefetched = compiled is not None
+        if entry is None and path.exists():
             entry = self._read(path, ingredients)
+        self.last_source = "exported" if entry is None else "loaded"
         if entry is None:
             entry = self._export(args)
             self._write(path, ingredients, entry)
-            self.last_source = "exported"
-        else:
-            self.last_source = "loaded"
-        exported = jax.export.deserialize(entry["serialized"])
-        call = jax.jit(exported.call)
+        if compiled is None:
+            compiled = _compile(entry, [_abstract(_to_data(x)) for x in jax.tree.leaves(args)])
+        _USED.append(path)
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
-
         single = environment()["device_count"] == 1
 
         def run(call_args):
@@ -231,7 +237,7 @@ class CachedProgram:
                 raise ValueError(f"{self.name}: program called with a different input structure")
             if single:  # committed or not, every input the same way: one compiled executable
                 leaves = jax.device_put(leaves, jax.devices()[0])
-            outs = call(*leaves)
+            outs = compiled(*leaves)
             outs = [_from_data(x, impl) for x, impl in zip(outs, out_impls, strict=True)]
             return jax.tree.unflatten(out_tree, outs)
 
@@ -267,20 +273,9 @@ class CachedProgram:
     def _read(self, path: Path, ingredients: Mapping[str, Any]) -> dict[str, Any] | None:
         """The entry at ``path``, or None (with a warning) if it is unusable."""
         try:
-            raw = path.read_bytes()
-            if not raw.startswith(MAGIC):
-                raise ValueError("not an nsi_jax program file")
-            pos = len(MAGIC)
-            header_len = int.from_bytes(raw[pos : pos + 8], "little")
-            header = json.loads(raw[pos + 8 : pos + 8 + header_len])
-            body = raw[pos + 8 + header_len :]
-            if len(body) != header["body_bytes"]:
-                raise ValueError(f"truncated ({len(body)} of {header['body_bytes']} bytes)")
-            if hashlib.sha256(body).hexdigest() != header["body_sha256"]:
-                raise ValueError("checksum mismatch")
+            header, entry = _read_entry(path)
             if header["ingredients"] != json.loads(json.dumps(ingredients, default=str)):
                 raise ValueError("recorded key ingredients differ")
-            entry = pickle.loads(body)
             os.utime(path)  # recently used: kept by the pruning
             return entry
         except Exception as e:  # any unreadable entry is rebuilt, never fatal
@@ -321,6 +316,121 @@ class CachedProgram:
         finally:
             if tmp is not None:
                 Path(tmp).unlink(missing_ok=True)
+
+
+def _read_entry(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(header, entry) of the file at ``path``; raises ValueError if it is not a complete,
+    intact entry (wrong magic, truncated, checksum)."""
+    raw = path.read_bytes()
+    if not raw.startswith(MAGIC):
+        raise ValueError("not an nsi_jax program file")
+    pos = len(MAGIC)
+    header_len = int.from_bytes(raw[pos : pos + 8], "little")
+    header = json.loads(raw[pos + 8 : pos + 8 + header_len])
+    body = raw[pos + 8 + header_len :]
+    if len(body) != header["body_bytes"]:
+        raise ValueError(f"truncated ({len(body)} of {header['body_bytes']} bytes)")
+    if hashlib.sha256(body).hexdigest() != header["body_sha256"]:
+        raise ValueError("checksum mismatch")
+    return header, pickle.loads(body)
+
+
+def _compile(entry: Mapping[str, Any], avals=None):
+    """The entry's StableHLO compiled (through JAX's persistent cache) for inputs ``avals``
+    (default: the exported program's own, unplaced)."""
+    exported = jax.export.deserialize(entry["serialized"])
+    if avals is None:
+        avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.in_avals]
+    return jax.jit(exported.call).lower(*avals).compile()
+
+
+# -- warm starts in the background ------------------------------------------------------------
+
+_USED: list[Path] = []  # entries this process loaded or wrote, in order
+_PREFETCHED: dict[Path, Future] = {}
+_HINTS = "hints"
+
+
+def used_entries() -> list[Path]:
+    """The program entries this process has run so far (each once, in first-use order)."""
+    return list(dict.fromkeys(_USED))
+
+
+def prefetch(paths) -> None:
+    """Read the entries at ``paths`` and compile them (from JAX's persistent cache, when warm)
+    in background threads, so that a later first call of the program they hold finds it
+    ready. Nothing is trusted here: that call still compares the entry's recorded key
+    ingredients with its own and ignores a prefetched entry that differs. Missing files are
+    skipped."""
+    for p in paths:
+        p = Path(p)
+        if p in _PREFETCHED or not p.is_file():
+            continue
+        fut: Future = Future()
+        _PREFETCHED[p] = fut
+
+        def work(p=p, fut=fut):
+            try:
+                header, entry = _read_entry(p)
+                if any("sharding" in x for x in header["ingredients"]["inputs"]):
+                    raise ValueError("inputs placed over several devices: the call compiles")
+                fut.set_result((header["ingredients"], entry, _compile(entry)))
+            except Exception as e:  # the first call reads the file itself and reports it
+                fut.set_exception(e)
+
+        threading.Thread(target=work, name=f"nsi_jax-prefetch-{p.name}", daemon=True).start()
+
+
+def _take_prefetched(path: Path, ingredients: Mapping[str, Any]):
+    """(entry, compiled) of a prefetched ``path`` whose recorded ingredients equal
+    ``ingredients``; (None, None) otherwise."""
+    fut = _PREFETCHED.pop(path, None)
+    if fut is None:
+        return None, None
+    try:
+        recorded, entry, compiled = fut.result()
+    except Exception:
+        return None, None
+    if recorded != json.loads(json.dumps(ingredients, default=str)):
+        return None, None
+    os.utime(path)
+    return entry, compiled
+
+
+def _hint_path(directory: Path, hint_key: Mapping[str, Any]) -> Path:
+    text = json.dumps(hint_key, sort_keys=True, default=str)
+    return Path(directory) / _HINTS / f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.json"
+
+
+def remember(directory: str | Path | None, hint_key: Mapping[str, Any]) -> None:
+    """Record which entries this process used, under ``hint_key`` (e.g. a command line), so
+    that the next run with the same key can :func:`prefetch` them before it can compute their
+    keys. Best effort: a hint that cannot be written is skipped."""
+    if directory is None:
+        return
+    used = [p for p in used_entries() if p.parent == Path(directory)]
+    if not used:
+        return
+    path = _hint_path(Path(directory), hint_key)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            json.dump([p.name for p in used], f)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Path]:
+    """The entries a previous run with ``hint_key`` used ([] if none is recorded)."""
+    if directory is None:
+        return []
+    try:
+        names = json.loads(_hint_path(Path(directory), hint_key).read_text())
+        return [Path(directory) / str(n) for n in names if str(n).endswith(SUFFIX)]
+    except (OSError, ValueError, TypeError):
+        return []
 
 
 def _prune(directory: Path, keep: int = MAX_ENTRIES) -> None:

@@ -238,3 +238,41 @@ def test_enable_after_the_first_compile_takes_effect(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert int(p.stdout.strip().splitlines()[-1]) >= 1, p.stdout
+
+
+# -- the stored executable and warm starts in the background -----------------------------------
+
+
+def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)
+    program_cache.remember(tmp_path, {"command": "toy"})
+    (path,) = program_cache.recall(tmp_path, {"command": "toy"})  # this folder's entries only
+    assert path.name.startswith("toy-") and program_cache.recall(tmp_path, {"other": 1}) == []
+    program_cache.prefetch([path, tmp_path / "missing.nsiprog"])
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    out = prog(*args)
+    assert path not in program_cache._PREFETCHED  # taken by the call
+    assert prog.last_source == "loaded" and prog.last_prefetched
+    assert _leaves_equal(out, TOY(*args))  # the typed key in and out included
+    # a prefetched file under another key's name is read but not used: the call's own key rules
+    other = CachedProgram(TOY, "toy", {"v": 2}, tmp_path)
+    wrong = other.path_for(other.digest(other.ingredients(args)))
+    wrong.write_bytes(path.read_bytes())  # the {"v": 1} program filed under {"v": 2}'s name
+    program_cache.prefetch([wrong])
+    with pytest.warns(ProgramCacheWarning, match="ingredients differ"):
+        other(*args)
+    assert other.last_source == "exported" and not other.last_prefetched
+
+
+def test_the_warm_start_hint_ignores_options_that_change_no_program():
+    from nsi_jax import cli
+
+    def hint(*extra):
+        argv = ["simulate", "--robot", "panda", "--episodes", "8", *extra]
+        return cli.program_hint("simulate", cli.build_parser().parse_args(argv))
+
+    base = hint("--out", "a", "--seed", "1")
+    assert base == hint("--out", "b", "--seed", "2", "--no-progress", "--overwrite")
+    assert base != hint("--out", "a", "--duration", "0.5")  # another program: another hint
+    assert base["command"] == "simulate" and "out" not in base and "seed" not in base

@@ -185,6 +185,7 @@ def _tune(args: argparse.Namespace) -> int:
     if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
         distributed.setup(dist)
         writer = distributed.is_writer()
+    hint = base.warm_start("tune", args) if dist is None else None
     cache_root = base.setup_compilation_cache(not args.no_cache)
     robot = base._load_robot(args.robot)
     spec = base.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
@@ -330,6 +331,7 @@ def _tune(args: argparse.Namespace) -> int:
         out / "before_after.png",
     )
     paths += ["loss.png", "before_after.png"]
+    base.remember_programs(hint)
     print(
         f"held-out loss {loss_before:.4g} -> {loss_after:.4g} "
         f"({100 * (loss_after - loss_before) / loss_before:+.0f} %), best at step "
@@ -410,6 +412,7 @@ def _check(args: argparse.Namespace) -> int:
             "--record: needs a canonical gains file and the margins (no --no-margins)"
         )
     t0 = time.perf_counter()
+    hint = base.warm_start("check", args)
     base.setup_compilation_cache(not args.no_cache)
     robot = base._load_robot(args.robot)
     src = chk.load_source(args.file, robot, args.format)
@@ -452,6 +455,7 @@ def _check(args: argparse.Namespace) -> int:
         _write_text_atomic(
             Path(args.json).expanduser(), json.dumps(_jsonable(doc), indent=2) + "\n", False
         )
+    base.remember_programs(hint)
     print(f"checked in {time.perf_counter() - t0:.0f} s")
     return 0
 
