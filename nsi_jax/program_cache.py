@@ -418,6 +418,7 @@ def remember(directory: str | Path | None, hint_key: Mapping[str, Any]) -> None:
         with os.fdopen(fd, "w") as f:
             json.dump([p.name for p in used], f)
         os.replace(tmp, path)
+        _prune(path.parent, keep=4 * MAX_ENTRIES, suffix=".json")
     except OSError:
         pass
 
@@ -433,8 +434,8 @@ def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Pa
         return []
 
 
-def _prune(directory: Path, keep: int = MAX_ENTRIES) -> None:
-    files = sorted(directory.glob(f"*{SUFFIX}"), key=lambda p: p.stat().st_mtime, reverse=True)
+def _prune(directory: Path, keep: int = MAX_ENTRIES, suffix: str = SUFFIX) -> None:
+    files = sorted(directory.glob(f"*{suffix}"), key=lambda p: p.stat().st_mtime, reverse=True)
     for p in files[keep:]:
         p.unlink(missing_ok=True)
 
