@@ -412,15 +412,20 @@ def remember(directory: str | Path | None, hint_key: Mapping[str, Any]) -> None:
     if not used:
         return
     path = _hint_path(Path(directory), hint_key)
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
         with os.fdopen(fd, "w") as f:
             json.dump([p.name for p in used], f)
         os.replace(tmp, path)
+        tmp = None
         _prune(path.parent, keep=4 * MAX_ENTRIES, suffix=".json")
     except OSError:
         pass
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
 
 
 def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Path]:
