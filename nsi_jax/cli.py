@@ -114,16 +114,16 @@ def warm_start(command: str, args: argparse.Namespace) -> dict | None:
     """Start loading, in background threads, the compiled programs that the last run of the
     same command line used (:func:`nsi_jax.program_cache.prefetch`): they load while this run
     still imports, reads its robot and samples episodes. Each program's first call checks its
-    own key, so a stale hint costs some background work, never a wrong program. Returns the
-    hint to pass to :func:`remember_programs` at the end (None with ``--no-cache``)."""
-    if getattr(args, "no_cache", False):
-        return None
-    from nsi_jax import program_cache
+    own key, so a stale hint costs some background work, never a wrong program. Call it after
+    :func:`setup_compilation_cache` (the background compiles read JAX's cache too). Returns the
+    hint to pass to :func:`remember_programs` at the end (None when the caches are off)."""
+    from nsi_jax import cache, program_cache
 
+    folder = cache.program_dir()
+    if folder is None:
+        return None
     hint = program_hint(command, args)
-    root = setup_compilation_cache(True)  # the background compiles read JAX's cache too
-    if root is not None:
-        program_cache.prefetch(program_cache.recall(root / "programs", hint))
+    program_cache.prefetch(program_cache.recall(folder, hint))
     return hint
 
 
@@ -288,6 +288,8 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         import jax
         import numpy as np
 
+        # before anything compiles, so every compile of this run can use (and fill) the cache
+        cache = setup_compilation_cache(not args.no_cache)
         # several processes bypass the program cache (nsi_jax.distributed)
         hint = warm_start("simulate", args) if dist is None else None
         from nsi_jax import engine, report
@@ -299,8 +301,6 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
         writer = distributed.is_writer()
     if args.timings:
         phases.listen_to_jax()
-    # before anything compiles, so every compile of this run can use (and fill) the cache
-    cache = setup_compilation_cache(not args.no_cache)
     with phases("load_robot"):
         robot = _load_robot(args.robot)
     spec = load_spec_arg(args, robot, EpisodeSpec())

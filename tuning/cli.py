@@ -185,8 +185,8 @@ def _tune(args: argparse.Namespace) -> int:
     if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
         distributed.setup(dist)
         writer = distributed.is_writer()
-    hint = base.warm_start("tune", args) if dist is None else None
     cache_root = base.setup_compilation_cache(not args.no_cache)
+    hint = base.warm_start("tune", args) if dist is None else None
     robot = base._load_robot(args.robot)
     spec = base.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
     objective = obj.ObjectiveSpec()
@@ -412,8 +412,8 @@ def _check(args: argparse.Namespace) -> int:
             "--record: needs a canonical gains file and the margins (no --no-margins)"
         )
     t0 = time.perf_counter()
-    hint = base.warm_start("check", args)
     base.setup_compilation_cache(not args.no_cache)
+    hint = base.warm_start("check", args)
     robot = base._load_robot(args.robot)
     src = chk.load_source(args.file, robot, args.format)
     ho = chk.heldout_setup(src.provenance, args.episodes, args.seed)
