@@ -176,6 +176,25 @@ def _null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
     return dq - J.T @ la.spd_solve(JJt, J @ dq)
 
 
+def _per_episode(tree, anchor: jax.Array):
+    """``tree`` unchanged, bit for bit, but computed from ``anchor`` (an array of the episode).
+
+    Under ``vmap`` each leaf then carries the episode axis from the start. The initial carry
+    of the time scans holds constants (most of MJX's data template, zeroed accumulators) that
+    only become per-episode after one step; vmap's scan rule finds that out by batching the
+    scan body again, and again for the nested window scans (Panda episode program, tracing
+    7.7-8.2 -> 6.2-6.8 s in three alternating pairs; the compiled program is unchanged up to
+    how its initial carry is broadcast: bit-identical results).
+    """
+    always = jnp.isnan(anchor.ravel()[0]) | True
+
+    def select(x):  # lax.select: jnp.where returns a zero-size operand as it is
+        x = jnp.asarray(x)
+        return jax.lax.select(jnp.broadcast_to(always, x.shape), x, x)
+
+    return jax.tree.map(select, tree)
+
+
 def episode_fn(
     robot: Robot,
     spec: EpisodeSpec,
@@ -335,6 +354,7 @@ def episode_fn(
             jnp.zeros((), bool),
             jnp.full((), -1, jnp.int32),
         )
+        carry0 = _per_episode(carry0, ep.q_init)
         carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer, dtype=jnp.int32))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
         out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)

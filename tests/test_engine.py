@@ -175,3 +175,29 @@ def test_held_damping_changes_little(panda, results):
         dev = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-9))
         print(f"{name}: max relative difference held vs every step {dev:.2e}")
         assert dev < tol, name
+
+
+def test_initial_carry_is_per_episode_and_unchanged():
+    """engine._per_episode returns its tree bit for bit, and under vmap every leaf (zero-size
+    ones included: jnp.where would hand those back unbatched) carries the episode axis, so
+    vmap's scan rule batches the episode loop once instead of again per newly batched leaf
+    (the tracing cost it avoids is reported in the issue notes, not timed here)."""
+    tree = {
+        "q": jnp.array([0.0, -0.0, 1.5], jnp.float32),
+        "empty": jnp.zeros((0,), jnp.float32),
+        "count": jnp.full((), -1, jnp.int32),
+        "flag": jnp.zeros((), bool),
+        "nan": jnp.array([np.nan, np.inf], jnp.float32),
+    }
+    anchor = jnp.ones((3, 7), jnp.float32)
+    out = jax.jit(jax.vmap(lambda a: engine._per_episode(tree, a)))(anchor)
+    for name, x in tree.items():
+        got = np.asarray(out[name])
+        assert got.shape == (3, *x.shape) and got.dtype == x.dtype, name
+        want = np.broadcast_to(np.asarray(x), got.shape)
+        assert got.tobytes() == want.tobytes(), name  # bit for bit, -0.0 and NaN included
+    for x in tree.values():
+        # out_axes=None is refused for an output that carries the batch axis
+        with pytest.raises(ValueError):
+            jax.vmap(lambda a, x=x: engine._per_episode(x, a), out_axes=None)(anchor)
+        jax.vmap(lambda a, x=x: x, out_axes=None)(anchor)  # the plain leaf is not batched

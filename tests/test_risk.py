@@ -178,3 +178,36 @@ def test_parse_risk_imports_no_jax():
         "sys.exit(f'imported {bad}' if bad else 0)"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_per_copy_gradients_equal_per_episode_gradients():
+    """objective._per_copy_gradients (the gradient of the summed losses w.r.t. one copy of θ
+    per episode) equals vmap(value_and_grad) on a scan whose carry starts independent of θ,
+    and an episode with a non-finite loss leaves the others' gradients finite. float32;
+    rtol 1e-6: the same operations, batched before or after differentiation."""
+    from tuning import objective as ob
+
+    def one(theta, ep):
+        def step(c, x):
+            c = c * theta["a"] + jnp.sin(theta["b"] * x) * ep
+            return c, None
+
+        c, _ = jax.lax.scan(step, jnp.zeros(3), jnp.linspace(0.0, 1.0, 20))
+        loss = jnp.sum(c**2) + jnp.log(ep)  # log(0) = -inf: a non-finite episode
+        return loss, {"c": c}
+
+    theta = {"a": jnp.float32(0.9), "b": jnp.array([1.0, 2.0, 3.0], jnp.float32)}
+    eps = jnp.array([0.5, 1.0, 0.0, 2.0], jnp.float32)
+    got = jax.jit(ob._per_copy_gradients(one))(theta, eps)
+    (loss, aux), grad = jax.vmap(jax.value_and_grad(one, has_aux=True), in_axes=(None, 0))(
+        theta, eps
+    )
+    np.testing.assert_allclose(got.loss, loss, rtol=1e-6)
+    np.testing.assert_allclose(got.terms["c"], aux["c"], rtol=1e-6)
+    for k in theta:
+        assert got.grad[k].shape == (4, *theta[k].shape)
+        np.testing.assert_allclose(got.grad[k], grad[k], rtol=1e-6, atol=1e-6)
+    assert not np.isfinite(got.loss[2])
+    finite = np.array([True, True, False, True])
+    for k in theta:
+        assert np.all(np.isfinite(np.asarray(got.grad[k])[finite])), k

@@ -212,14 +212,38 @@ def episode_grads_fn(problem: Problem, mode: str = "reverse") -> Callable:
         return terms.loss, terms
 
     if mode == "reverse":
-        per_episode = jax.value_and_grad(one, has_aux=True)
-    else:
+        return _per_copy_gradients(one)
 
-        def per_episode(theta, ep):
-            return _jacfwd_with_aux(one, theta, ep)
+    def per_episode(theta, ep):
+        return _jacfwd_with_aux(one, theta, ep)
 
     def f(theta: Theta, episodes) -> EpisodeGrads:
         (losses, terms), grads = jax.vmap(per_episode, in_axes=(None, 0))(theta, episodes)
+        return EpisodeGrads(loss=losses, grad=grads, terms=terms)
+
+    return f
+
+
+def _per_copy_gradients(one: Callable) -> Callable:
+    """Reverse mode: each episode's gradient as the gradient of the summed losses w.r.t. its
+    own copy of θ (episode i depends on copy i only, so it is exactly ∂loss_i/∂θ).
+
+    Equal to ``vmap(grad(one))``, but the batch axis is added before differentiation, so JAX
+    differentiates the batched rollout instead of batching its backward scans: there the
+    gradient accumulators start as (unbatched) zeros and become per-episode after one step,
+    and vmap's scan rule batches each backward scan again to find that out (the tests' short
+    Panda problem: tracing 35-39 -> 28-29 s in three alternating pairs; values equal to
+    float32 rounding, ~2e-6 relative).
+    """
+
+    def total(thetas: Theta, episodes):
+        losses, terms = jax.vmap(one)(thetas, episodes)
+        return jnp.sum(losses), (losses, terms)
+
+    def f(theta: Theta, episodes) -> EpisodeGrads:
+        count = jax.tree.leaves(episodes)[0].shape[0]
+        thetas = jax.tree.map(lambda x: jnp.broadcast_to(x, (count, *jnp.shape(x))), theta)
+        (_, (losses, terms)), grads = jax.value_and_grad(total, has_aux=True)(thetas, episodes)
         return EpisodeGrads(loss=losses, grad=grads, terms=terms)
 
     return f
