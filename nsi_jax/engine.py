@@ -176,8 +176,9 @@ def _null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
     return dq - J.T @ la.spd_solve(JJt, J @ dq)
 
 
-def _per_episode(tree, anchor: jax.Array):
-    """``tree`` unchanged, bit for bit, but computed from ``anchor`` (an array of the episode).
+def _per_episode(tree, anchor: jax.Array, gains=None):
+    """``tree`` unchanged, bit for bit, but computed from ``anchor`` (an array of the episode)
+    and from ``gains``.
 
     Under ``vmap`` each leaf then carries the episode axis from the start. The initial carry
     of the time scans holds constants (most of MJX's data template, zeroed accumulators) that
@@ -185,12 +186,26 @@ def _per_episode(tree, anchor: jax.Array):
     scan body again, and again for the nested window scans (Panda episode program, tracing
     7.7-8.2 -> 6.2-6.8 s in three alternating pairs; the compiled program is unchanged up to
     how its initial carry is broadcast: bit-identical results).
+
+    Differentiated w.r.t. the gains, each floating leaf likewise has a tangent from the start,
+    so jvp's scan rule does not find the carry's tangents nonzero only after one step and
+    differentiate the body again (nor vmap over forward-mode directions batch it again). That
+    tangent goes through the branch ``lax.select`` never picks: its value and the cotangent
+    it hands back are exactly zero, even where a diverging episode's cotangent is not finite
+    (the tests' short Panda tuning problem, two alternating pairs: tracing the reverse-mode
+    gradient 29.6-31.3 -> 23.8-26.5 s, the forward-mode one over 26 parameters 32.5-33.0 ->
+    19.5-22.4 s; the compiled programs give bit-identical results).
     """
     always = jnp.isnan(anchor.ravel()[0]) | True
+    floats = [g for g in jax.tree.leaves(gains) if jnp.issubdtype(jnp.result_type(g), jnp.inexact)]
+    zero = 0 * sum(jnp.ravel(g)[0] for g in floats) if floats else None
 
     def select(x):  # lax.select: jnp.where returns a zero-size operand as it is
         x = jnp.asarray(x)
-        return jax.lax.select(jnp.broadcast_to(always, x.shape), x, x)
+        other = x
+        if zero is not None and jnp.issubdtype(x.dtype, jnp.inexact):
+            other = x + zero.astype(x.dtype)
+        return jax.lax.select(jnp.broadcast_to(always, x.shape), x, other)
 
     return jax.tree.map(select, tree)
 
@@ -354,7 +369,7 @@ def episode_fn(
             jnp.zeros((), bool),
             jnp.full((), -1, jnp.int32),
         )
-        carry0 = _per_episode(carry0, ep.q_init)
+        carry0 = _per_episode(carry0, ep.q_init, gains)
         carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer, dtype=jnp.int32))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
         out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)

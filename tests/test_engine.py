@@ -201,3 +201,28 @@ def test_initial_carry_is_per_episode_and_unchanged():
         with pytest.raises(ValueError):
             jax.vmap(lambda a, x=x: engine._per_episode(x, a), out_axes=None)(anchor)
         jax.vmap(lambda a, x=x: x, out_axes=None)(anchor)  # the plain leaf is not batched
+
+
+def test_initial_carry_tangent_is_exactly_zero():
+    """With gains, engine._per_episode gives every floating leaf a tangent w.r.t. them (so
+    jvp's scan rule sees the carry's tangents from the first step) that is exactly zero, and
+    hands back an exactly zero cotangent even for a NaN or infinite one (a diverging episode
+    must not leak into the gains' gradient through the initial carry)."""
+    tree = {"q": jnp.array([0.5, -1.0], jnp.float32), "n": jnp.int32(3)}
+    gains = {"K": jnp.array([200.0, 10.0], jnp.float32), "D": jnp.float32(1.0)}
+    anchor = jnp.ones(7, jnp.float32)
+
+    def f(g):
+        return engine._per_episode(tree, anchor, g)["q"]
+
+    out, tangent = jax.jvp(f, (gains,), (jax.tree.map(jnp.ones_like, gains),))
+    assert np.asarray(out).tobytes() == np.asarray(tree["q"]).tobytes()
+    np.testing.assert_array_equal(tangent, 0.0)
+    # the tangent is not a symbolic zero: it depends on the gains' tangent (a linear map)
+    jaxpr = jax.make_jaxpr(lambda g, t: jax.jvp(f, (g,), (t,))[1])(gains, gains)
+    assert any(e.primitive.name == "select_n" for e in jaxpr.eqns)
+    _, vjp = jax.vjp(f, gains)
+    for ct in (jnp.array([np.nan, 1.0]), jnp.array([np.inf, -np.inf])):
+        (g_ct,) = vjp(ct.astype(jnp.float32))
+        for leaf in jax.tree.leaves(g_ct):
+            np.testing.assert_array_equal(leaf, 0.0)
