@@ -17,69 +17,22 @@ Three ways to get a damping matrix D from a stiffness K (all pure, one arm, any 
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
 from . import linalg as la
+from .sqrtm import SQRTM_SPREAD, spd_sqrtm
+
+__all__ = [
+    "SQRTM_SPREAD",
+    "inertia_damping",
+    "inertia_damping_from_inverse",
+    "spd_sqrtm",
+    "task_inverse_inertia",
+    "unit_mass_damping",
+]
 
 _TINY = 1e-12
-
-
-# Eigenvalue spread λ_max/λ_min of the matrix that the square root resolves to the dtype's
-# precision (float32 cannot resolve wider spreads anyway). For natural frequencies this is
-# ω_max/ω_min ≤ 1e3 (float32) / 1e4 (float64). Wider spreads leave the smallest square roots
-# too small (the softest modes under-damped), never NaN.
-SQRTM_SPREAD = {jnp.dtype(jnp.float32): 1e6, jnp.dtype(jnp.float64): 1e8}
-
-
-@functools.cache
-def _newton_schulz_scalings(spread: float, tol: float, k: int) -> tuple[float, ...]:
-    """Static scaling factors α_k of the scaled Newton–Schulz iteration (Chen & Chow 2014).
-
-    The iteration is the Newton–Schulz sign iteration ``X ← ½ α X (3 − α² X²)`` applied to
-    ``[[0, A], [I, 0]]`` (whose sign is ``[[0, A^½], [A^-½, 0]]``). With the spectrum of X in
-    [l, 1], ``α = √(3 / (1 + l + l²))`` maps both ends to the same value, the new lower bound
-    ``l ← ½ α (3 − α²)``; α → 1 (plain Newton–Schulz) as l → 1. l₀ follows from the spread.
-    """
-    lo = (1.0 / (spread * k**0.5)) ** 0.5  # ‖A‖_F ≤ √k λ_max for a (k, k) matrix
-    alphas = []
-    while 1.0 - lo > tol:
-        a = (3.0 / (1.0 + lo + lo * lo)) ** 0.5
-        alphas.append(a)
-        lo = 0.5 * a * (3.0 - a * a)
-    return (*alphas, 1.0)
-
-
-def spd_sqrtm(A: jax.Array) -> jax.Array:
-    """Principal square root of a symmetric positive semi-definite matrix (k, k).
-
-    Scaled coupled Newton–Schulz iteration on ``A / c``, ``c = ‖A‖_F`` (every eigenvalue in
-    (0, 1]): ``T = ½ α (3I − α² Z Y)``, ``Y ← Y T``, ``Z ← T Z``; ``Y → (A/c)^½``,
-    ``Z → (A/c)^-½`` (Higham, "Functions of Matrices", 2008, §6.3 for the unscaled form).
-    Matrix products only — no eigenvectors — so it is fast under a large ``vmap``, and its
-    derivative (plain autodiff of the fixed iteration, a polynomial in A) is finite at repeated
-    eigenvalues (isotropic K) and at zero ones. 12 (float32) / 16 (float64) steps (7×7) reach
-    the dtype's precision for eigenvalue spreads up to :data:`SQRTM_SPREAD`.
-    """
-    k = A.shape[0]
-    dtype = jnp.dtype(A.dtype)
-    A = 0.5 * (A + A.T)
-    eye = jnp.eye(k, dtype=dtype)
-    c = jnp.sqrt(jnp.sum(A * A) + _TINY)
-    alphas = _newton_schulz_scalings(SQRTM_SPREAD.get(dtype, 1e8), float(jnp.finfo(dtype).eps), k)
-
-    def step(YZ, a):
-        Y, Z = YZ
-        T = (1.5 * a) * eye - (0.5 * a**3) * la.matmul(Z, Y)
-        return (la.matmul(Y, T), la.matmul(T, Z)), None
-
-    # a scan over the static factors (not unrolled): small graphs to compile, also for
-    # jacfwd/jacrev of the whole law
-    (Y, _), _ = jax.lax.scan(step, (A / c, eye), jnp.asarray(alphas, dtype))
-    Y = jnp.sqrt(c) * Y
-    return 0.5 * (Y + Y.T)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:

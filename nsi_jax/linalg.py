@@ -9,14 +9,34 @@ does not help). These unrolled versions are elementwise code under ``vmap`` — 
 no hang — and for 6×6/7×7 matrices they are as fast or faster.
 
 Everything takes one matrix (batch with ``vmap``) and is differentiable by plain autodiff. (The
-matrix square root, :func:`nsi_jax.damping.spd_sqrtm`, is a Newton–Schulz iteration on
+matrix square root, :func:`nsi_jax.sqrtm.spd_sqrtm`, is a Newton–Schulz iteration on
 :func:`matmul`: no eigendecomposition is needed anywhere in the hot path.)
+
+Entries and rows are read through one ``lax.split`` per matrix (:func:`_entries`), not by
+indexing: reverse mode transposes a split into one concatenate, but each ``A[i, j]`` into a
+zero-padded copy of the whole matrix that is then summed (k² of them per Cholesky factor).
+Measured at batch 1024 (float32, 7×7, reverse mode, per matrix): ``F⁻¹ K F⁻ᵀ`` from
+``F = cholesky(M)`` 38.8 -> 3.3 µs, the whole inertia-aware damping 61 -> 18 µs (with the
+square root's own derivative, :mod:`nsi_jax.sqrtm`); values agree to rounding (XLA fuses
+the two forms differently: the tuning loss moved by 1.8e-7 relative in float32).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+
+def _rows(x: jax.Array) -> list[jax.Array]:
+    """``[x[0], x[1], ...]`` along the first axis, as one split: its transpose (reverse mode)
+    is one concatenate, where k separate slices transpose to k zero-padded full-size arrays
+    that are then summed."""
+    return [jnp.reshape(r, r.shape[1:]) for r in jax.lax.split(x, [1] * x.shape[0], axis=0)]
+
+
+def _entries(A: jax.Array) -> list[list[jax.Array]]:
+    """``A[i][j]`` of a (k, m) matrix as nested lists of scalars (see :func:`_rows`)."""
+    return [_rows(r) for r in _rows(A)]
 
 
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -33,9 +53,10 @@ def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     iteration's two products redo ``Z Y`` once per entry (k-fold work). Values and derivatives
     are unchanged (the barrier is an identity).
     """
-    out = a[:, 0, None] * b[None, 0, :]
+    cols, rows = _rows(a.T), _rows(b)
+    out = cols[0][:, None] * rows[0][None, :]
     for j in range(1, a.shape[1]):
-        out = out + a[:, j, None] * b[None, j, :]
+        out = out + cols[j][:, None] * rows[j][None, :]
     return jax.lax.optimization_barrier(out)
 
 
@@ -46,16 +67,17 @@ def cholesky(A: jax.Array) -> jax.Array:
     whole factorization fuses into elementwise loops: no per-column updates of a (k, k) array.
     """
     k = A.shape[0]
+    a = _entries(A)
     L = [[None] * k for _ in range(k)]
     zero = jnp.zeros((), A.dtype)
     for j in range(k):
-        d = A[j, j]
+        d = a[j][j]
         for m in range(j):
             d = d - L[j][m] * L[j][m]
         L[j][j] = jnp.sqrt(d)
         inv = 1.0 / L[j][j]
         for i in range(j + 1, k):
-            v = A[i, j]
+            v = a[i][j]
             for m in range(j):
                 v = v - L[i][m] * L[j][m]
             L[i][j] = v * inv
@@ -65,24 +87,26 @@ def cholesky(A: jax.Array) -> jax.Array:
 def solve_lower(L: jax.Array, b: jax.Array) -> jax.Array:
     """x with ``L x = b``; L (k, k) lower triangular, b (k,) or (k, m) (row by row)."""
     k = L.shape[0]
+    Le, rows = _entries(L), _rows(b)
     x = []
     for i in range(k):
-        v = b[i]
+        v = rows[i]
         for j in range(i):
-            v = v - L[i, j] * x[j]
-        x.append(v / L[i, i])
+            v = v - Le[i][j] * x[j]
+        x.append(v / Le[i][i])
     return jnp.stack(x)
 
 
 def solve_lower_t(L: jax.Array, b: jax.Array) -> jax.Array:
     """x with ``Lᵀ x = b``; L (k, k) lower triangular, b (k,) or (k, m) (row by row)."""
     k = L.shape[0]
+    Le, rows = _entries(L), _rows(b)
     x = [None] * k
     for i in reversed(range(k)):
-        v = b[i]
+        v = rows[i]
         for j in range(i + 1, k):
-            v = v - L[j, i] * x[j]
-        x[i] = v / L[i, i]
+            v = v - Le[j][i] * x[j]
+        x[i] = v / Le[i][i]
     return jnp.stack(x)
 
 

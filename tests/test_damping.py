@@ -14,6 +14,7 @@ from jax.test_util import check_grads
 
 from nsi_jax import damping as dmp
 from nsi_jax import linalg as la
+from nsi_jax import sqrtm
 
 
 @pytest.fixture(autouse=True)
@@ -173,6 +174,79 @@ def test_spd_sqrtm_beyond_design_spread_and_singular():
     np.testing.assert_allclose(spd_sqrtm(jnp.asarray(P)), P, rtol=0, atol=1e-14)
     jf, jr = (np.asarray(x) for x in f_sym_jacs(jnp.asarray(P / 2.0)))
     assert np.all(np.isfinite(jf)) and np.all(np.isfinite(jr))
+
+
+def _frechet_reference(A: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """Daleckii–Krein (numpy eigh): the X with S X + X S = sym(G), S = sqrtm(A) SPD."""
+    lam, Q = np.linalg.eigh(A)
+    s = np.sqrt(lam)
+    Gs = 0.5 * (G + G.T)
+    return Q @ ((Q.T @ Gs @ Q) / (s[:, None] + s[None, :])) @ Q.T
+
+
+spd_sqrtm_vjp = jax.jit(lambda A, G: jax.vjp(dmp.spd_sqrtm, A)[1](G)[0])
+# reverse-mode autodiff through the iteration itself (how the vjp was computed before)
+iteration_vjp = jax.jit(lambda A, G: jax.vjp(lambda A: sqrtm._iterate(0.5 * (A + A.T)), A)[1](G)[0])
+
+
+@pytest.mark.parametrize("k", [3, 6, 7])
+def test_spd_sqrtm_reverse_mode_is_the_frechet_derivative(k):
+    # the vjp is the forward-mode map applied to the cotangent (self-adjoint at symmetric A):
+    # equal to the eigendecomposition formula and to autodiff through the iteration, float64,
+    # 1e-10 relative (the iteration converges to ~1e-15; cond(A) <= 30 here)
+    rng = np.random.default_rng(k)
+    for seed in range(3):
+        A = random_spd(k, seed=100 + 10 * k + seed, scale=5.0)
+        G = rng.standard_normal((k, k))
+        ct = np.asarray(spd_sqrtm_vjp(jnp.asarray(A), jnp.asarray(G)))
+        assert rel(ct, _frechet_reference(A, G)) < 1e-10
+        assert rel(ct, iteration_vjp(jnp.asarray(A), jnp.asarray(G))) < 1e-10
+        np.testing.assert_allclose(ct, ct.T, rtol=0, atol=1e-14 * np.abs(ct).max())
+
+
+def test_spd_sqrtm_derivative_batching():
+    # the derivative's batching rule: directions at one A (A unbatched, as under jacfwd),
+    # a batch of A with their own directions, and a batch of A with one direction all give
+    # the per-item jvp / vjp (1e-10 absolute on entries of order 1: the same arithmetic, fused
+    # differently under each batching; 1.4e-12 observed)
+    rng = np.random.default_rng(5)
+    As = jnp.asarray(np.stack([random_spd(4, seed=s) for s in range(3)]))
+    Es = jnp.asarray(rng.standard_normal((3, 4, 4)))
+    jvp = jax.jit(lambda A, E: jax.jvp(dmp.spd_sqrtm, (A,), (E,))[1])
+    one = [[np.asarray(jvp(As[i], Es[j])) for j in range(3)] for i in range(3)]
+    cases = {
+        "directions at one A": (
+            jax.vmap(jvp, in_axes=(None, 0))(As[0], Es),
+            [one[0][j] for j in range(3)],
+        ),
+        "batch of A and E": (jax.vmap(jvp)(As, Es), [one[i][i] for i in range(3)]),
+        "batch of A, one E": (
+            jax.vmap(jvp, in_axes=(0, None))(As, Es[1]),
+            [one[i][1] for i in range(3)],
+        ),
+    }
+    for name, (got, want) in cases.items():
+        np.testing.assert_allclose(got, np.stack(want), rtol=0, atol=1e-10, err_msg=name)
+    vjps = jax.jit(jax.vmap(lambda A, G: jax.vjp(dmp.spd_sqrtm, A)[1](G)[0], in_axes=(None, 0)))
+    got = vjps(As[0], Es)
+    for j in range(3):
+        want = spd_sqrtm_vjp(As[0], Es[j])
+        np.testing.assert_allclose(got[j], want, rtol=0, atol=1e-10, err_msg="vjp directions")
+
+
+def test_spd_sqrtm_second_order():
+    # forward over reverse (a Hessian-vector product) goes through the derivative's own jvp
+    # rule: equal to central differences of the gradient, eps 1e-5 (error ~eps² + 1e-16/eps
+    # ≈ 1e-10 relative); 1e-6 is loose
+    A = jnp.asarray(random_spd(4, seed=8, scale=2.0))
+    rng = np.random.default_rng(8)
+    W, V = (jnp.asarray(rng.standard_normal((4, 4))) for _ in range(2))
+    grad = jax.jit(jax.grad(lambda A: jnp.sum(W * dmp.spd_sqrtm(A))))
+    hvp = jax.jit(lambda A, V: jax.jvp(grad, (A,), (V,))[1])(A, V)
+    eps = 1e-5
+    fd = (grad(A + eps * V) - grad(A - eps * V)) / (2 * eps)
+    assert np.all(np.isfinite(np.asarray(hvp)))
+    assert rel(hvp, fd) < 1e-6
 
 
 def test_small_linear_algebra_matches_numpy():
