@@ -276,10 +276,20 @@ def _run(args, timeout=900) -> subprocess.CompletedProcess:
 
 
 def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
-    """Start a tune, send ``sig`` once its checkpoint records >= min_step steps."""
+    """Start a tune, send ``sig`` once its checkpoint records >= min_step steps.
+
+    The tune runs through tests/slow_tune.py, 0.5 s of sleep before each gradient step: warm,
+    the tests' 6 small steps can otherwise all end before the signal lands (observed once the
+    gradient got cheaper: exit 0 instead of 130). The signal then falls inside the loop, with
+    >= 1 s to spare before the next checkpoint (eval every 2 steps); results are unchanged."""
     out = Path(args[args.index("--out") + 1])
+    env = dict(_env(), NSI_JAX_TEST_STEP_DELAY_S="0.5")
     p = subprocess.Popen(
-        _cmd(args), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT
+        [sys.executable, str(Path(__file__).with_name("slow_tune.py")), *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
     )
     t0 = time.time()
     try:

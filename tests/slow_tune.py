@@ -1,0 +1,27 @@
+"""``nsi-jax tune`` with every gradient step made slower by ``NSI_JAX_TEST_STEP_DELAY_S``
+seconds (a sleep before it; the results are unchanged), for the tests that interrupt a run
+between two checkpoints: at the tests' size a warm run's remaining steps can otherwise end
+before a signal sent on seeing a checkpoint arrives. Usage: ``python slow_tune.py tune ...``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from nsi_jax.cli import exit_now
+from tuning import tuner
+from tuning.cli import main
+
+_DELAY_S = float(os.environ.get("NSI_JAX_TEST_STEP_DELAY_S", "0"))
+_gradient = tuner.Tuner.gradient
+
+
+def _slow_gradient(self, theta, step):
+    time.sleep(_DELAY_S)  # a SIGINT here lands inside Tuner.run's loop, as at any step
+    return _gradient(self, theta, step)
+
+
+if __name__ == "__main__":
+    tuner.Tuner.gradient = _slow_gradient
+    exit_now(main())
