@@ -7,6 +7,7 @@ before a signal sent on seeing a checkpoint arrives. Usage: ``python slow_tune.p
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 from nsi_jax.cli import exit_now
@@ -23,5 +24,9 @@ def _slow_gradient(self, theta, step):
 
 
 if __name__ == "__main__":
+    # a process started with SIGINT ignored (inherited) never raises KeyboardInterrupt: the
+    # test's SIGINT must act as a Ctrl-C does in a terminal
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    print(f"slow_tune: SIGINT was {os.environ.get('NSI_JAX_TEST_PARENT_SIGINT')}", flush=True)
     tuner.Tuner.gradient = _slow_gradient
     exit_now(main())

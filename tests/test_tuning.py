@@ -284,6 +284,7 @@ def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
     >= 1 s to spare before the next checkpoint (eval every 2 steps); results are unchanged."""
     out = Path(args[args.index("--out") + 1])
     env = dict(_env(), NSI_JAX_TEST_STEP_DELAY_S="0.5")
+    env["NSI_JAX_TEST_PARENT_SIGINT"] = str(signal.getsignal(signal.SIGINT))
     p = subprocess.Popen(
         [sys.executable, str(Path(__file__).with_name("slow_tune.py")), *args],
         env=env,
@@ -292,6 +293,7 @@ def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
         cwd=ROOT,
     )
     t0 = time.time()
+    stdout = stderr = b""
     try:
         while p.poll() is None and time.time() - t0 < timeout:
             ck = out / CHECKPOINT
@@ -305,11 +307,15 @@ def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
                     p.send_signal(sig)
                     break
             time.sleep(0.05)
-        p.communicate(timeout=timeout)
+        stdout, stderr = p.communicate(timeout=timeout)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
+    expected = 130 if sig == signal.SIGINT else -sig
+    if p.returncode != expected:  # say what the child saw (for a failure's message)
+        print(f"tune child exited {p.returncode}; stdout: {stdout[-2000:]!r}")
+        print(f"stderr: {stderr[-2000:]!r}")
     return p.returncode
 
 
