@@ -1,7 +1,9 @@
-"""``nsi-jax tune`` with every gradient step made slower by ``NSI_JAX_TEST_STEP_DELAY_S``
-seconds (a sleep before it; the results are unchanged), for the tests that interrupt a run
-between two checkpoints: at the tests' size a warm run's remaining steps can otherwise end
-before a signal sent on seeing a checkpoint arrives. Usage: ``python slow_tune.py tune ...``.
+"""``nsi-jax tune`` for the tests that interrupt a run between two checkpoints: SIGINT acts as
+Ctrl-C in a terminal (the default handler, even when this process was started with SIGINT
+ignored, as children of a background job are), and every gradient step is made slower by
+``NSI_JAX_TEST_STEP_DELAY_S`` seconds (a sleep before it; the results are unchanged), so a
+signal sent on seeing a checkpoint lands before the next one. Usage:
+``python slow_tune.py tune ...``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,6 @@ if __name__ == "__main__":
     # a process started with SIGINT ignored (inherited) never raises KeyboardInterrupt: the
     # test's SIGINT must act as a Ctrl-C does in a terminal
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    print(f"slow_tune: SIGINT was {os.environ.get('NSI_JAX_TEST_PARENT_SIGINT')}", flush=True)
+    print(f"slow_tune: parent's SIGINT {os.environ.get('NSI_JAX_TEST_PARENT_SIGINT')}", flush=True)
     tuner.Tuner.gradient = _slow_gradient
     exit_now(main())

@@ -278,10 +278,12 @@ def _run(args, timeout=900) -> subprocess.CompletedProcess:
 def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
     """Start a tune, send ``sig`` once its checkpoint records >= min_step steps.
 
-    The tune runs through tests/slow_tune.py, 0.5 s of sleep before each gradient step: warm,
-    the tests' 6 small steps can otherwise all end before the signal lands (observed once the
-    gradient got cheaper: exit 0 instead of 130). The signal then falls inside the loop, with
-    >= 1 s to spare before the next checkpoint (eval every 2 steps); results are unchanged."""
+    The tune runs through tests/slow_tune.py: it restores the default SIGINT handler (the
+    suite started as a background job of a non-interactive shell, ``.ci/run &``, hands its
+    children SIGINT ignored: the run then finished with exit 0 instead of 130) and sleeps
+    0.5 s before each gradient step, so each signal lands inside the loop with >= 1 s to spare
+    before the next checkpoint (eval every 2 steps) however fast the steps are; results are
+    unchanged."""
     out = Path(args[args.index("--out") + 1])
     env = dict(_env(), NSI_JAX_TEST_STEP_DELAY_S="0.5")
     env["NSI_JAX_TEST_PARENT_SIGINT"] = str(signal.getsignal(signal.SIGINT))
