@@ -29,6 +29,5 @@ if __name__ == "__main__":
     # a process started with SIGINT ignored (inherited) never raises KeyboardInterrupt: the
     # test's SIGINT must act as a Ctrl-C does in a terminal
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    print(f"slow_tune: parent's SIGINT {os.environ.get('NSI_JAX_TEST_PARENT_SIGINT')}", flush=True)
     tuner.Tuner.gradient = _slow_gradient
     exit_now(main())

@@ -286,7 +286,6 @@ def _kill_after_checkpoint(args, sig, min_step: int, timeout=900) -> int:
     unchanged."""
     out = Path(args[args.index("--out") + 1])
     env = dict(_env(), NSI_JAX_TEST_STEP_DELAY_S="0.5")
-    env["NSI_JAX_TEST_PARENT_SIGINT"] = str(signal.getsignal(signal.SIGINT))
     p = subprocess.Popen(
         [sys.executable, str(Path(__file__).with_name("slow_tune.py")), *args],
         env=env,
