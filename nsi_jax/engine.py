@@ -38,6 +38,9 @@ from .robot import Robot
 from .sim import ee_wrench_to_xfrc
 from .target import Target
 
+Remat = Literal["none", "step", "window"]
+REMAT_MODES: tuple[str, ...] = ("none", "step", "window")
+
 
 class EpisodeOutput(NamedTuple):
     """Per-episode result: metrics and the decimated envelope.
@@ -215,17 +218,30 @@ def episode_fn(
     spec: EpisodeSpec,
     config: ControllerConfig,
     decimate: int,
-    remat: bool = False,
+    remat: Remat = "none",
 ) -> Callable[[Gains, Episodes], EpisodeOutput]:
     """The pure function simulating ONE episode (vmap it). Static: robot, spec, config.
 
-    ``remat``: wrap each window of ``decimate`` steps, and each step inside it, in
-    ``jax.checkpoint``: reverse-mode gradients store one carry per window (memory bounded by
-    the horizon / decimate), and the backward pass of a window stores one carry per step
-    instead of every step's residuals. Each step is evaluated three times per gradient, yet
-    this is faster than stacking the residuals (Panda, default tuning problem, 256 episodes:
-    gradient 416 -> 343 ms for 20 steps, compile 93 -> 81 s; nested checkpoints, measured).
+    ``remat``, for reverse-mode gradients (see :data:`REMAT_MODES`):
+
+    - "none": no ``jax.checkpoint`` (forward programs; reverse mode would keep every step's
+      residuals: gigabytes);
+    - "step": a checkpoint around each control step. The backward pass keeps one carry per
+      step (:func:`carry_bytes` per episode and step: the physics state, controller state and
+      accumulators) and evaluates each step twice in all. The cheapest gradient where its
+      memory fits;
+    - "window": checkpoints around each window of ``decimate`` steps and each step inside it:
+      one carry per window, so ``decimate`` times less memory, at the cost of a third
+      evaluation of each step.
+
+    Measured in one process (Panda, default tuning problem, 26 gains): 64 episodes x 300
+    steps, gradient 1.51 s ("window") vs 1.16 s ("step"), ratio to the forward 6.4x vs 4.9x,
+    trace + compile 82 vs 68 s; 256 x 500: 6.72 vs 5.20 s (7.3x vs 5.6x). Checkpoint
+    policies that also save dot or transcendental results cost more than they save (4.8x),
+    keeping every residual costs most (7.8x).
     """
+    if remat not in REMAT_MODES:
+        raise ConfigError(f"remat: one of {REMAT_MODES}, got {remat!r}")
     T = spec.timing.steps
     n_outer = -(-T // decimate)
     max_delay = spec.sensing.delay_steps[1]
@@ -260,9 +276,9 @@ def episode_fn(
         payload_on = spec.randomization.payload_on
 
         def control_step(carry, step):
-            d, cs, buf, tau_prev, acc, bad, bad_step = carry
+            state, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
-            d = physics.prepare(m, d)
+            d = physics.prepare(m, _with_state(robot.data_template, state))
             # the controller compensates the nominal gravity (the payload is unknown to it);
             # static: without a payload (mass range [0, 0], sampled as exactly 0) the plant's
             # body COMs in ``d`` are the nominal ones, so d.xipos serves
@@ -331,51 +347,75 @@ def episode_fn(
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)
-            # only the state is frozen: every other field is recomputed from it by prepare()
-            d = d_new.replace(
-                qpos=jnp.where(keep, d.qpos, d_new.qpos),
-                qvel=jnp.where(keep, d.qvel, d_new.qvel),
-                act=jnp.where(keep, d.act, d_new.act),
-                qacc_warmstart=jnp.where(keep, d.qacc_warmstart, d_new.qacc_warmstart),
-                time=jnp.where(keep, d.time, d_new.time),
-            )
+            # only the state is carried (every other field of the data is recomputed from it
+            # by prepare()); a frozen episode keeps its state
+            state = jax.tree.map(lambda old, new: jnp.where(keep, old, new), state, _state(d_new))
             cs = jax.tree.map(lambda old, new: jnp.where(keep, old, new), cs, cs_new)
             env = jnp.where(counted, jnp.stack([ep_norm, er_norm]), 0.0)
-            return (d, cs, buf, tau_m, acc, bad | now_bad, bad_step), env
+            return (state, cs, buf, tau_m, acc, bad | now_bad, bad_step), env
 
-        # reverse mode keeps one carry per window; the backward pass of a window recomputes it
-        # keeping one carry per step, and each step's backward recomputes that step. Both sit
-        # in a scan body, which already keeps XLA from merging a recomputation with the
-        # forward pass: no CSE barriers needed (prevent_cse=False, as jax.checkpoint's
-        # documentation advises under scan)
+        # "step": the backward pass recomputes each step from its carry; "window": it
+        # recomputes a window keeping one carry per step, and each step from that. Both sit in
+        # a scan body, which already keeps XLA from merging a recomputation with the forward
+        # pass: no CSE barriers needed (prevent_cse=False, as jax.checkpoint's documentation
+        # advises under scan)
         remat_fn = functools.partial(jax.checkpoint, prevent_cse=False)
-        step_fn = remat_fn(control_step) if remat else control_step
+        step_fn = control_step if remat == "none" else remat_fn(control_step)
 
         def window(carry, j):
             steps = j * decimate + jnp.arange(decimate, dtype=jnp.int32)
             carry, env = jax.lax.scan(step_fn, carry, steps)
             return carry, jnp.max(env, axis=0)
 
-        if remat:
+        if remat == "window":
             window = remat_fn(window)
 
-        buf0 = jnp.tile(g0, (L, 1))
-        carry0 = (
-            d0,
-            ControllerState.zeros(robot),
-            buf0,
-            g0,
-            metrics.init(robot.n, k_push, robot.dtype),
-            jnp.zeros((), bool),
-            jnp.full((), -1, jnp.int32),
-        )
-        carry0 = _per_episode(carry0, ep.q_init, gains)
+        carry0 = _per_episode(_initial_carry(robot, k_push, L, _state(d0), g0), ep.q_init, gains)
         carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer, dtype=jnp.int32))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
         out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)
         return EpisodeOutput(metrics=out, envelope=env)
 
     return run
+
+
+def _state(d: mjx.Data) -> dict[str, jax.Array]:
+    """The fields of MJX data that one step carries to the next (the rest is recomputed)."""
+    return {f: getattr(d, f) for f in _STATE_FIELDS}
+
+
+def _with_state(template: mjx.Data, state: dict[str, jax.Array]) -> mjx.Data:
+    return template.replace(**state)
+
+
+_STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
+
+
+def _initial_carry(robot: Robot, k_push: int, L: int, state, g0: jax.Array) -> tuple:
+    """The time scans' carry: physics state, controller state, the torque delay line (L, n),
+    the last applied torque, the metric accumulators, diverged flag and step."""
+    return (
+        state,
+        ControllerState.zeros(robot),
+        jnp.tile(g0, (L, 1)),
+        g0,
+        metrics.init(robot.n, k_push, robot.dtype),
+        jnp.zeros((), bool),
+        jnp.full((), -1, jnp.int32),
+    )
+
+
+def carry_bytes(robot: Robot, spec: EpisodeSpec) -> int:
+    """Bytes of one episode's scan carry: what reverse mode with ``remat="step"`` keeps per
+    step and episode."""
+    d = robot.data_template
+    g0 = jnp.zeros(robot.n, robot.dtype)
+    carry = jax.eval_shape(
+        lambda: _initial_carry(
+            robot, spec.pushes.count, spec.sensing.delay_steps[1] + 1, _state(d), g0
+        )
+    )
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry)))
 
 
 @functools.lru_cache(maxsize=16)

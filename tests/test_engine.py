@@ -3,6 +3,7 @@ flagging and freezing, metric sanity, bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -118,6 +119,26 @@ def test_bad_arguments(panda):
         engine.simulate(panda, gains, SPEC, jax.random.key(0), 0)
     with pytest.raises(ConfigError, match="chunk_size"):
         engine.simulate(panda, gains, SPEC, jax.random.key(0), 2, chunk_size=0)
+    with pytest.raises(ConfigError, match="remat"):
+        engine.episode_fn(panda, SPEC, nsi_jax.ControllerConfig(), 10, remat=True)
+
+
+def test_carry_bytes_counts_the_carry(panda):
+    """What reverse mode keeps per step and episode: the physics state (qpos, qvel, act,
+    qacc_warmstart, time; not the rest of MJX's data, which prepare() recomputes), the
+    controller state, the torque delay line and the accumulators. Two more delay steps add two
+    rows of n float32 torques to the delay line; one more push adds its accumulators."""
+    base = engine.carry_bytes(panda, SPEC)
+    d = panda.data_template
+    state = sum(np.asarray(getattr(d, f)).nbytes for f in ("qpos", "qvel", "act", "time"))
+    state += np.asarray(d.qacc_warmstart).nbytes
+    full = sum(np.asarray(x).nbytes for x in jax.tree.leaves(d))
+    assert state < base < full
+    lo, hi = SPEC.sensing.delay_steps
+    longer = SPEC.replace(sensing=dataclasses.replace(SPEC.sensing, delay_steps=(lo, hi + 2)))
+    assert engine.carry_bytes(panda, longer) - base == 2 * panda.n * 4
+    more = SPEC.replace(pushes=dataclasses.replace(SPEC.pushes, count=SPEC.pushes.count + 1))
+    assert engine.carry_bytes(panda, more) > base
 
 
 _SHARDED = textwrap.dedent(

@@ -174,6 +174,39 @@ def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch,
     np.testing.assert_allclose(float(grad_at_start.loss), losses.mean(), rtol=1e-6)
 
 
+def test_reverse_mode_checkpoints_steps_while_their_carries_fit(problem, monkeypatch):
+    """Reverse mode keeps one carry per step ("step") up to ob.STEP_CARRIES_MAX_BYTES, one per
+    window beyond it ("window"); the default budget takes the benchmark's 256 x 1000-step
+    gradient by steps."""
+    stored = engine.carry_bytes(problem.robot, problem.spec) * problem.spec.timing.steps * B
+    monkeypatch.setattr(ob, "STEP_CARRIES_MAX_BYTES", stored)
+    assert ob.reverse_remat(problem, B) == "step"
+    assert ob.reverse_remat(problem, B + 1) == "window"
+    monkeypatch.undo()
+    long = dataclasses.replace(
+        problem, spec=problem.spec.replace(timing=dataclasses.replace(SPEC.timing, duration_s=1))
+    )
+    assert ob.reverse_remat(long, 256) == "step"
+    assert ob.reverse_remat(long, 100_000) == "window"
+
+
+@pytest.mark.heavy  # compiles a second gradient program: ~1.5 min
+def test_window_checkpoints_give_the_same_gradient(
+    problem, theta0, batch, grad_at_start, monkeypatch
+):
+    """The "window" checkpointing (taken when the per-step carries would not fit) computes the
+    same minibatch gradient as the default "step" one: the same arithmetic, evaluated in
+    another order of recomputations (float32: 1e-4 of the largest gradient; measured 2e-6 at
+    64 x 300 steps)."""
+    monkeypatch.setattr(ob, "STEP_CARRIES_MAX_BYTES", 0)
+    assert ob.reverse_remat(problem, B) == "window"
+    per = jax.jit(ob.episode_grads_fn(problem))(theta0, batch)
+    out = ob.combine(per, jnp.ones(B, bool))
+    np.testing.assert_allclose(float(out.loss), float(grad_at_start.loss), rtol=1e-6)
+    got, want = _flat(out.grad), _flat(grad_at_start.grad)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.abs(want).max())
+
+
 def test_default_scenario_has_an_interior_optimum(panda):
     """Held-out loss over a stiffness scale (task and null stiffness × s, ξ = 1) on the default
     scenario is U-shaped: stiffer is not always better (the effort term from velocity noise

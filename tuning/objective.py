@@ -193,26 +193,52 @@ def _tree_all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
+#: Reverse mode checkpoints each control step while the carries it keeps (one per step and
+#: episode, :func:`nsi_jax.engine.carry_bytes`) fit in this many bytes, else each window of
+#: ``decimate`` steps (``decimate`` times less memory, each step evaluated once more).
+STEP_CARRIES_MAX_BYTES = 2**30
+
+
+def reverse_remat(problem: Problem, episodes: int) -> str:
+    """The checkpointing of a reverse-mode gradient over ``episodes`` episodes: "step" where
+    its stored carries fit in :data:`STEP_CARRIES_MAX_BYTES`, else "window"."""
+    per_step = engine.carry_bytes(problem.robot, problem.spec)
+    stored = per_step * problem.spec.timing.steps * episodes
+    return "step" if stored <= STEP_CARRIES_MAX_BYTES else "window"
+
+
 def episode_grads_fn(problem: Problem, mode: str = "reverse") -> Callable:
     """``(θ, episodes (B,)) -> EpisodeGrads``: each episode's loss and gradient (pure; jit it
     at the edge). The risk measure does not enter: :func:`combine` weights the episodes.
 
-    mode: "reverse" (``jax.checkpoint`` around each window of ``decimate`` steps and each
-    step in it: memory bounded by horizon / decimate carries per episode) or "forward"
-    (``jacfwd`` over the free parameters; cheaper only for very few parameters).
+    mode: "reverse" (``jax.checkpoint`` around each step, or each window of steps where the
+    batch's carries would not fit: :func:`reverse_remat`, decided when traced, from the batch
+    size) or "forward" (``jacfwd`` over the free parameters; cheaper only for very few
+    parameters).
     """
     if mode not in ("reverse", "forward"):
         raise ConfigError(f"mode: 'reverse' or 'forward', got {mode!r}")
     p = problem
-    run = engine.episode_fn(p.robot, p.spec, p.config, p.decimate, remat=mode == "reverse")
 
-    def one(theta: Theta, ep) -> tuple[jax.Array, LossTerms]:
-        out = run(p.param.to_gains(theta), ep)
-        terms = episode_loss(out.metrics, p.objective, p.spec.diverge_error_m)
-        return terms.loss, terms
+    def loss_of(run: Callable) -> Callable:
+        def one(theta: Theta, ep) -> tuple[jax.Array, LossTerms]:
+            out = run(p.param.to_gains(theta), ep)
+            terms = episode_loss(out.metrics, p.objective, p.spec.diverge_error_m)
+            return terms.loss, terms
+
+        return one
 
     if mode == "reverse":
-        return _per_copy_gradients(one)
+
+        def reverse(theta: Theta, episodes) -> EpisodeGrads:
+            count = jax.tree.leaves(episodes)[0].shape[0]
+            remat = reverse_remat(p, count)
+            run = engine.episode_fn(p.robot, p.spec, p.config, p.decimate, remat=remat)
+            return _per_copy_gradients(loss_of(run))(theta, episodes)
+
+        return reverse
+
+    one = loss_of(engine.episode_fn(p.robot, p.spec, p.config, p.decimate))
 
     def per_episode(theta, ep):
         return _jacfwd_with_aux(one, theta, ep)
