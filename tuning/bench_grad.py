@@ -4,8 +4,8 @@ Prints, each measured in a fresh child process on the default tuning problem (Pa
 ``diagonal``, inertia-aware damping, the default scenario):
 
 1. compile of the reverse-mode gradient program, cold (empty cache folder) and warm (the
-   serialized program and XLA executable from the cold run): trace + lower + compile, and the
-   first call;
+   serialized program and XLA executable from the cold run): the first call, and that call
+   less the second one (one run), which is what tracing or loading and compiling cost;
 2. one gradient step against one forward rollout of the same minibatch (``--batch`` ×
    ``--steps``), their ratio, for reverse mode (and forward mode with ``--forward``);
 3. the peak resident memory of a ``--mem-batch`` × ``--mem-steps`` gradient (the child's
@@ -50,6 +50,8 @@ CHILD = textwrap.dedent(
     t2 = time.perf_counter()
     res = {"import_and_setup_s": t1 - t0, "first_gradient_call_s": t2 - t1,
            "source": tuner.grad_program.last_source}
+    jax.block_until_ready(tuner.minibatch_gradient(theta, eps, valid))
+    res["second_gradient_call_s"] = time.perf_counter() - t2
     if args["time"]:
         fwd = jax.jit(ob.loss_fn(prob))
         jax.block_until_ready(fwd(theta, eps, valid))
@@ -105,15 +107,19 @@ def main(argv=None) -> int:
         if not a.skip_mem:
             results["memory"] = _child(tmp, a.robot, a.mem_batch, a.mem_steps, "reverse", False)
     ratio = cold["gradient_s"] / cold["forward_s"]
+    for r in (cold, warm):  # the first call less a run: what tracing / loading and compiling cost
+        r["program_s"] = r["first_gradient_call_s"] - r["second_gradient_call_s"]
     print(f"nsi-jax bench grad: robot={a.robot}, diagonal (26 gains), default scenario")
     print(f"  load average at start: {results['load_average'][0]:.2f}")
     print(
-        f"  gradient program, cold: first call {cold['first_gradient_call_s']:.1f} s "
-        f"(trace + lower + compile; target <= 90 s), process {cold['process_wall_s']:.1f} s"
+        f"  gradient program, cold: first call {cold['first_gradient_call_s']:.1f} s = trace + "
+        f"lower + compile {cold['program_s']:.1f} s (target <= 90 s) + one run "
+        f"{cold['second_gradient_call_s']:.2f} s; process {cold['process_wall_s']:.1f} s"
     )
     print(
-        f"  gradient program, warm: first call {warm['first_gradient_call_s']:.1f} s "
-        f"({warm['source']}; target <= 10 s), process {warm['process_wall_s']:.1f} s"
+        f"  gradient program, warm: first call {warm['first_gradient_call_s']:.1f} s = "
+        f"{warm['source']} + compile from the cache {warm['program_s']:.1f} s (target <= 10 s) "
+        f"+ one run {warm['second_gradient_call_s']:.2f} s; process {warm['process_wall_s']:.1f} s"
     )
     print(
         f"  batch {a.batch} x {a.steps} steps: forward {cold['forward_s']:.2f} s, reverse "
