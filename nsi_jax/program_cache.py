@@ -21,6 +21,7 @@ digest of nsi_jax's own source files (so an edited checkout never runs a stale p
 
 from __future__ import annotations
 
+import atexit
 import functools
 import hashlib
 import json
@@ -378,7 +379,24 @@ def prefetch(paths) -> None:
             except Exception as e:  # the first call reads the file itself and reports it
                 fut.set_exception(e)
 
-        threading.Thread(target=work, name=f"nsi_jax-prefetch-{p.name}", daemon=True).start()
+        t = threading.Thread(target=work, name=f"{PREFETCH_THREAD}-{p.name}", daemon=True)
+        if not _THREADS:
+            atexit.register(_join_prefetch_threads)
+        _THREADS.append(t)
+        t.start()
+
+
+PREFETCH_THREAD = "nsi_jax-prefetch"
+_THREADS: list[threading.Thread] = []
+
+
+def _join_prefetch_threads(timeout_s: float = 120.0) -> None:
+    """At exit, wait for prefetches still compiling. A daemon thread inside XLA when the
+    interpreter shuts down aborts the process ("terminate called ...", exit 134), e.g. after
+    Ctrl-C or an error in the first seconds of a run that prefetched its programs."""
+    deadline = time.monotonic() + timeout_s
+    for t in _THREADS:
+        t.join(max(0.0, deadline - time.monotonic()))
 
 
 def _take_prefetched(path: Path, ingredients: Mapping[str, Any]):

@@ -7,6 +7,8 @@ episode program of the engine through the cache and compares it with the traced 
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 import warnings
 from typing import NamedTuple
 
@@ -263,6 +265,36 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     with pytest.warns(ProgramCacheWarning, match="ingredients differ"):
         other(*args)
     assert other.last_source == "exported" and not other.last_prefetched
+
+
+_EXIT_DURING_PREFETCH = """
+import atexit, sys, threading
+from nsi_jax import program_cache
+# registered before the prefetch, so it runs after program_cache's own exit hook (LIFO)
+atexit.register(lambda: print("alive at exit:", any(
+    t.is_alive() for t in threading.enumerate()
+    if t.name.startswith(program_cache.PREFETCH_THREAD))))
+program_cache.prefetch([sys.argv[1]])
+sys.exit(0)  # at once: the prefetch is still reading and compiling
+"""
+
+
+def test_exit_waits_for_a_prefetch_in_flight(tmp_path):
+    """A process that exits (Ctrl-C, an error) while a prefetch compiles waits for it: a daemon
+    thread inside XLA at interpreter shutdown can abort the process ("terminate called ...",
+    exit 134; seen once in the suite). The exit hook has joined the thread (none alive after
+    it) and the process exits 0."""
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*_args())
+    (path,) = tmp_path.glob("toy-*")
+    p = subprocess.run(
+        [sys.executable, "-c", _EXIT_DURING_PREFETCH, str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "alive at exit: False" in p.stdout, p.stdout
+    assert "terminate called" not in p.stderr
 
 
 def test_the_warm_start_hint_ignores_options_that_change_no_program():

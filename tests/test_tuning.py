@@ -387,6 +387,46 @@ def test_tune_command_outputs_and_resume_byte_identical(tmp_path):
     assert (out / "gains.yaml").read_bytes() == (a / "gains.yaml").read_bytes()
 
 
+def test_tune_interrupted_outside_the_steps_says_how_to_resume(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while the start gains are evaluated (before step 1) and while the final held-out
+    evaluations run (after the last step): exit 130, a checkpoint, no gains.yaml, and a
+    message with the command that resumes; resuming both gives the uninterrupted run's
+    gains.yaml, byte for byte. (In process, the held-out evaluation raising KeyboardInterrupt
+    at a chosen call.)"""
+    from tuning import cli
+
+    monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
+    real = Tuner.evaluate
+    calls = {"n": 0, "fail_at": -1}
+
+    def evaluate(self, theta):
+        calls["n"] += 1
+        if calls["n"] == calls["fail_at"]:
+            raise KeyboardInterrupt
+        return real(self, theta)
+
+    monkeypatch.setattr(Tuner, "evaluate", evaluate)
+    spec = _spec_file(tmp_path)
+    ref = tmp_path / "ref"
+    assert cli.main([*TUNE, "--spec", spec, "--out", str(ref)]) == 0
+    out = tmp_path / "out"
+    args = [*TUNE, "--spec", spec, "--out", str(out)]
+    capsys.readouterr()
+    calls.update(n=0, fail_at=1)  # the start point, inside Tuner.run
+    assert cli.main(args) == 130
+    err = capsys.readouterr().err
+    assert "interrupted before step 1" in err and "--resume" in err, err
+    assert (out / CHECKPOINT).is_file() and not (out / "gains.yaml").exists()
+    calls.update(n=0, fail_at=5)  # start, steps 2, 4, 6 (--eval-every 2), then the "before"
+    assert cli.main([*args, "--resume"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted after the last step" in err and "--resume" in err, err
+    assert not (out / "gains.yaml").exists()
+    calls.update(n=0, fail_at=-1)
+    assert cli.main([*args, "--resume"]) == 0
+    assert (out / "gains.yaml").read_bytes() == (ref / "gains.yaml").read_bytes()
+
+
 @pytest.mark.parametrize(
     "extra, field",
     [

@@ -272,73 +272,86 @@ def _tune(args: argparse.Namespace) -> int:
         state = tuner.run(state, checkpoint=ckpt, on_step=on_step)
     except TuneInterrupted as e:
         bar.close()
-        argv = " ".join(sys.argv[1:]) if sys.argv[1:] else f"tune --out {args.out}"
-        if "--resume" not in argv:
-            argv += " --resume"
-        print(f"nsi-jax: {e}; resume with: nsi-jax {argv}", file=sys.stderr)
+        print(f"nsi-jax: {e}; resume with: nsi-jax {_resume_command(args)}", file=sys.stderr)
         return 130
     finally:
         bar.close()
-
-    # held-out before (the start gains) and after (the best θ), same episodes
-    loss_before, res_before = tuner.evaluate(theta0)
-    loss_after, res_after = tuner.evaluate(state.best_theta)
-    if not writer:  # process 0 writes (then _tune_command tells us); we leave when it is done
-        distributed.finish(True)
+    try:
+        # held-out before (the start gains) and after (the best θ), same episodes
+        loss_before, res_before = tuner.evaluate(theta0)
+        loss_after, res_after = tuner.evaluate(state.best_theta)
+        if not writer:  # process 0 writes (then _tune_command tells us); we leave when it is done
+            distributed.finish(True)
+            return 0
+        before = report.summary(loss_before, res_before.metrics)
+        after = report.summary(loss_after, res_after.metrics)
+        print(report.table(before, after))
+        tuned = tuner.gains(state.best_theta)
+        provenance = {
+            "nsi_jax": nsi_jax.__version__,
+            "tool": "nsi-jax tune",
+            "seed": settings.seed,
+            "heldout_seed": settings.heldout_seed,
+            "settings": settings.to_dict(),
+            "parameterization": {"kind": param.kind, "freeze": sorted(param.freeze)},
+            **({"family": family, "family_options": family_options} if family is not None else {}),
+            "risk": args.risk,
+            "best_step": state.best_step,
+            "spec": spec.to_dict(),
+            "objective": objective.to_dict(),
+            "heldout": {"before": before, "after": after},
+        }
+        provenance = json.loads(json.dumps(_jsonable(provenance)))
+        paths = []
+        save_gains(out / "gains.yaml", tuned, robot, overwrite=True, meta=provenance)
+        paths.append("gains.yaml")
+        doc = {
+            "heldout": {"before": before, "after": after},
+            "best_step": state.best_step,
+            "skipped_steps": state.skipped,
+            "history": state.history,
+            "settings": settings.to_dict(),
+            "robot": robot.name,
+            "versions": versions(),
+            "devices": [str(d) for d in jax.devices()],
+            "timings_s": {
+                "process": time.perf_counter() - t_process,
+                "tuning_loop": state.wall_s,
+                **timings,
+            },
+        }
+        _write_text(out / "metrics.json", json.dumps(_jsonable(doc), indent=2) + "\n")
+        paths.append("metrics.json")
+        report.save_png(report.loss_figure(state.history), out / "loss.png")
+        report.save_png(
+            report.before_after_figure(res_before, res_after, ("start gains", "tuned")),
+            out / "before_after.png",
+        )
+        paths += ["loss.png", "before_after.png"]
+        base.remember_programs(hint)
+        print(
+            f"held-out loss {loss_before:.4g} -> {loss_after:.4g} "
+            f"({100 * (loss_after - loss_before) / loss_before:+.0f} %), best at step "
+            f"{state.best_step}; {time.perf_counter() - t_process:.0f} s; wrote {', '.join(paths)} "
+            f"to {out}"
+        )
         return 0
-    before = report.summary(loss_before, res_before.metrics)
-    after = report.summary(loss_after, res_after.metrics)
-    print(report.table(before, after))
-    tuned = tuner.gains(state.best_theta)
-    provenance = {
-        "nsi_jax": nsi_jax.__version__,
-        "tool": "nsi-jax tune",
-        "seed": settings.seed,
-        "heldout_seed": settings.heldout_seed,
-        "settings": settings.to_dict(),
-        "parameterization": {"kind": param.kind, "freeze": sorted(param.freeze)},
-        **({"family": family, "family_options": family_options} if family is not None else {}),
-        "risk": args.risk,
-        "best_step": state.best_step,
-        "spec": spec.to_dict(),
-        "objective": objective.to_dict(),
-        "heldout": {"before": before, "after": after},
-    }
-    provenance = json.loads(json.dumps(_jsonable(provenance)))
-    paths = []
-    save_gains(out / "gains.yaml", tuned, robot, overwrite=True, meta=provenance)
-    paths.append("gains.yaml")
-    doc = {
-        "heldout": {"before": before, "after": after},
-        "best_step": state.best_step,
-        "skipped_steps": state.skipped,
-        "history": state.history,
-        "settings": settings.to_dict(),
-        "robot": robot.name,
-        "versions": versions(),
-        "devices": [str(d) for d in jax.devices()],
-        "timings_s": {
-            "process": time.perf_counter() - t_process,
-            "tuning_loop": state.wall_s,
-            **timings,
-        },
-    }
-    _write_text(out / "metrics.json", json.dumps(_jsonable(doc), indent=2) + "\n")
-    paths.append("metrics.json")
-    report.save_png(report.loss_figure(state.history), out / "loss.png")
-    report.save_png(
-        report.before_after_figure(res_before, res_after, ("start gains", "tuned")),
-        out / "before_after.png",
-    )
-    paths += ["loss.png", "before_after.png"]
-    base.remember_programs(hint)
-    print(
-        f"held-out loss {loss_before:.4g} -> {loss_after:.4g} "
-        f"({100 * (loss_after - loss_before) / loss_before:+.0f} %), best at step "
-        f"{state.best_step}; {time.perf_counter() - t_process:.0f} s; wrote {', '.join(paths)} "
-        f"to {out}"
-    )
-    return 0
+    except KeyboardInterrupt:  # in the final evaluations or while writing
+        if not ckpt.is_file():
+            raise
+        print(
+            f"nsi-jax: interrupted after the last step, before all outputs were written; the "
+            f"checkpoint '{ckpt}' holds the finished run: write them with: nsi-jax "
+            f"{_resume_command(args)}",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _resume_command(args) -> str:
+    """The command line that resumes this tune (the user's own, with --resume)."""
+    argv = " ".join(sys.argv[1:]) if sys.argv[1:] else f"tune --out {args.out}"
+    return argv if "--resume" in argv else argv + " --resume"
 
 
 def _bar(total: int, initial: int, enabled: bool):

@@ -322,13 +322,13 @@ class Tuner:
         if self.multiprocess and not distributed.is_writer():
             checkpoint = None  # process 0 writes the checkpoints
         t_start = time.perf_counter() - state.wall_s
-        if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
-            loss, _ = self.evaluate(state.theta)
-            state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
-            state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
-            if checkpoint is not None:
-                save_checkpoint(checkpoint, state, fp)
         try:
+            if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
+                loss, _ = self.evaluate(state.theta)
+                state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
+                state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
+                if checkpoint is not None:
+                    save_checkpoint(checkpoint, state, fp)
             while state.step < s.steps:
                 k = state.step
                 out = self.gradient(state.theta, k)
@@ -368,10 +368,16 @@ class Tuner:
         except KeyboardInterrupt:
             if checkpoint is None:
                 raise
+            # before the start point's evaluation finished, the state is the initial one: its
+            # checkpoint resumes by evaluating the start point again
             save_checkpoint(checkpoint, state, fp)
+            where = (
+                "before step 1 (evaluating the start gains on the held-out set)"
+                if state.best_step < 0
+                else f"after step {state.step} of {s.steps}"
+            )
             raise TuneInterrupted(
-                f"interrupted after step {state.step} of {s.steps}; checkpoint written to "
-                f"'{checkpoint}'",
+                f"interrupted {where}; checkpoint written to '{checkpoint}'",
                 checkpoint,
                 state.step,
             ) from None
