@@ -184,7 +184,7 @@ def _per_episode(tree, anchor: jax.Array, gains=None):
     and from ``gains``.
 
     Under ``vmap`` each leaf then carries the episode axis from the start. The initial carry
-    of the time scans holds constants (most of MJX's data template, zeroed accumulators) that
+    of the time scans holds constants (the template's state fields, zeroed accumulators) that
     only become per-episode after one step; vmap's scan rule finds that out by batching the
     scan body again, and again for the nested window scans (Panda episode program, tracing
     7.7-8.2 -> 6.2-6.8 s in three alternating pairs; the compiled program is unchanged up to
