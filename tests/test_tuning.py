@@ -409,6 +409,7 @@ def test_tune_interrupted_outside_the_steps_says_how_to_resume(tmp_path, monkeyp
     spec = _spec_file(tmp_path)
     ref = tmp_path / "ref"
     assert cli.main([*TUNE, "--spec", spec, "--out", str(ref)]) == 0
+    assert "gradient=reverse (checkpoint per step)" in capsys.readouterr().out  # small batch
     out = tmp_path / "out"
     args = [*TUNE, "--spec", spec, "--out", str(out)]
     capsys.readouterr()

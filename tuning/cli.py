@@ -247,7 +247,12 @@ def _tune(args: argparse.Namespace) -> int:
         + (f"family={family} " if family is not None else "")
         + f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
         f"heldout={settings.heldout} horizon={spec.timing.duration_s:g} s "
-        f"devices={len(jax.devices())} cache={cache_root or 'off'}"
+        + (
+            f"gradient=reverse (checkpoint per {obj.reverse_remat(problem, settings.batch)}) "
+            if settings.mode == "reverse"
+            else "gradient=forward "
+        )
+        + f"devices={len(jax.devices())} cache={cache_root or 'off'}"
         + (f" process {jax.process_index()} of {jax.process_count()}" if dist else "")
         + (f" resuming at step {state.step}" if args.resume else ""),
         flush=True,
