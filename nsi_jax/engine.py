@@ -278,7 +278,7 @@ def episode_fn(
         def control_step(carry, step):
             state, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
-            d = physics.prepare(m, _with_state(robot.data_template, state))
+            d = physics.prepare(m, robot.data_template.replace(**state))
             # the controller compensates the nominal gravity (the payload is unknown to it);
             # static: without a payload (mass range [0, 0], sampled as exactly 0) the plant's
             # body COMs in ``d`` are the nominal ones, so d.xipos serves
@@ -370,7 +370,7 @@ def episode_fn(
         if remat == "window":
             window = remat_fn(window)
 
-        carry0 = _per_episode(_initial_carry(robot, k_push, L, _state(d0), g0), ep.q_init, gains)
+        carry0 = _per_episode(_initial_carry(robot, spec, _state(d0), g0), ep.q_init, gains)
         carry, env = jax.lax.scan(window, carry0, jnp.arange(n_outer, dtype=jnp.int32))
         acc, bad, bad_step = carry[4], carry[5], carry[6]
         out = metrics.finalize(acc, dt, push_end, window_end, bad, bad_step, total_steps=T)
@@ -379,27 +379,24 @@ def episode_fn(
     return run
 
 
+_STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
+
+
 def _state(d: mjx.Data) -> dict[str, jax.Array]:
     """The fields of MJX data that one step carries to the next (the rest is recomputed)."""
     return {f: getattr(d, f) for f in _STATE_FIELDS}
 
 
-def _with_state(template: mjx.Data, state: dict[str, jax.Array]) -> mjx.Data:
-    return template.replace(**state)
-
-
-_STATE_FIELDS = ("qpos", "qvel", "act", "qacc_warmstart", "time")
-
-
-def _initial_carry(robot: Robot, k_push: int, L: int, state, g0: jax.Array) -> tuple:
-    """The time scans' carry: physics state, controller state, the torque delay line (L, n),
-    the last applied torque, the metric accumulators, diverged flag and step."""
+def _initial_carry(robot: Robot, spec: EpisodeSpec, state, g0: jax.Array) -> tuple:
+    """The time scans' carry: physics state, controller state, the torque delay line
+    (max delay + 1, n), the last applied torque, the metric accumulators (one set per push),
+    diverged flag and step."""
     return (
         state,
         ControllerState.zeros(robot),
-        jnp.tile(g0, (L, 1)),
+        jnp.tile(g0, (spec.sensing.delay_steps[1] + 1, 1)),
         g0,
-        metrics.init(robot.n, k_push, robot.dtype),
+        metrics.init(robot.n, spec.pushes.count, robot.dtype),
         jnp.zeros((), bool),
         jnp.full((), -1, jnp.int32),
     )
@@ -408,13 +405,8 @@ def _initial_carry(robot: Robot, k_push: int, L: int, state, g0: jax.Array) -> t
 def carry_bytes(robot: Robot, spec: EpisodeSpec) -> int:
     """Bytes of one episode's scan carry: what reverse mode with ``remat="step"`` keeps per
     step and episode."""
-    d = robot.data_template
     g0 = jnp.zeros(robot.n, robot.dtype)
-    carry = jax.eval_shape(
-        lambda: _initial_carry(
-            robot, spec.pushes.count, spec.sensing.delay_steps[1] + 1, _state(d), g0
-        )
-    )
+    carry = jax.eval_shape(lambda: _initial_carry(robot, spec, _state(robot.data_template), g0))
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry)))
 
 
