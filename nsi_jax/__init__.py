@@ -1,8 +1,10 @@
 """nsi_jax: null-space Cartesian impedance control of redundant arms in JAX + MuJoCo MJX.
 
 Importing this package adds ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` (unless
-you set that flag yourself), because without it MJX on CPU is 100-600x slower. Import nsi_jax
-before creating any jax array.
+you set that flag yourself), because without it MJX on CPU is 100-600x slower, and asks XLA for
+one CPU device per usable core (``--xla_force_host_platform_device_count``; set
+``NSI_JAX_CPU_DEVICES`` to choose the count), over which the engine and the tuner shard their
+episodes. Import nsi_jax before creating any jax array.
 
 ``import nsi_jax`` itself is cheap: it sets the flag and imports neither jax nor mujoco. The
 re-exported names (``nsi_jax.Gains``, ``nsi_jax.load_robot``, ...) and the submodules
@@ -15,9 +17,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from ._xla import ensure_cpu_devices as _ensure_cpu_devices
 from ._xla import ensure_flag as _ensure_flag
 
 _ensure_flag()  # only touches os.environ; must stay before anything that may import jax
+_ensure_cpu_devices()  # one CPU device per usable core ($NSI_JAX_CPU_DEVICES to choose)
 
 from ._xla import flag_state as flag_state  # noqa: E402  (light: no jax)
 from .errors import ConfigError as ConfigError  # noqa: E402

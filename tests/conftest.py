@@ -9,6 +9,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+# One CPU device per test process (set before nsi_jax is imported, which would otherwise ask
+# for one per core): pytest-xdist already runs one worker per core, and the suite's
+# subprocesses load the programs these workers compile (same device count, same keys). The
+# tests of the one-device-per-core default and of several devices set their own count.
+os.environ.setdefault("NSI_JAX_CPU_DEVICES", "1")
+
 import jax
 import numpy as np
 import pytest

@@ -257,6 +257,66 @@ def test_tuner_lowers_the_loss_and_resumes_bit_exactly(tuner, theta0, tmp_path):
         assert resumed.best_step == full.best_step and resumed.best_loss == full.best_loss
 
 
+_TWO_DEVICES = """
+import dataclasses, sys
+import numpy as np
+import nsi_jax, jax, jax.numpy as jnp
+sys.path.insert(0, {tests!r})
+from conftest import short_tuning_settings, short_tuning_spec
+from tuning import objective as ob
+from tuning.params import Parameterization
+from tuning.tuner import CHECKPOINT, TuneInterrupted, Tuner, fingerprint, load_checkpoint
+assert len(jax.devices()) == 2, jax.devices()
+robot = nsi_jax.load_robot("panda")
+problem = ob.make_problem(robot, Parameterization.for_robot(robot), short_tuning_spec())
+settings = dataclasses.replace(short_tuning_settings(), batch=3, heldout=3)
+tuner = Tuner(problem, settings)
+theta0 = jax.tree.map(jnp.asarray, problem.param.init_theta(nsi_jax.Gains.default(robot)))
+flat = lambda t: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(t)])
+g = tuner.gradient(theta0, 0)
+full = tuner.run(tuner.initial_state(theta0))
+ckpt = {ckpt!r}
+def stop_at_3(state, entry):
+    if entry["step"] == 3:
+        raise KeyboardInterrupt
+try:
+    tuner.run(tuner.initial_state(theta0), checkpoint=ckpt, on_step=stop_at_3)
+except TuneInterrupted:
+    pass
+fp = fingerprint(problem, settings)
+resumed = tuner.run(load_checkpoint(ckpt, tuner.initial_state(theta0), fp))
+held = [h["heldout_loss"] for h in full.history if "heldout_loss" in h]
+np.savez({out!r}, padded=tuner.layout.padded, loss=float(g.loss), grad=flat(g.grad),
+         full=flat(full.theta), resumed=flat(resumed.theta), held=np.asarray(held),
+         best=full.best_loss, skipped=full.skipped)
+"""
+
+
+def test_tuner_on_two_devices_pads_an_odd_batch(tuner, theta0, batch, tmp_path):
+    """$NSI_JAX_CPU_DEVICES=2 in a fresh process: a batch of 3 episodes is padded to 4 (one per
+    device pair) and masked, so its gradient equals this process's one-device gradient of the
+    same 4 episodes with the 4th masked out; the tune runs (loss down) and resumes bit-exactly
+    there too. Tolerance: each device computes 2 episodes instead of 4 side by side and the
+    episode sum is reduced across devices, so float32 rounding differs (rtol 1e-4 of max |g|)."""
+    out, ckpt = tmp_path / "two.npz", tmp_path / CHECKPOINT
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["NSI_JAX_CPU_DEVICES"] = "2"
+    env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)
+    code = _TWO_DEVICES.format(tests=str(ROOT / "tests"), out=str(out), ckpt=str(ckpt))
+    p = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1200
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    z = np.load(out)
+    assert int(z["padded"]) == 4
+    one = tuner.minibatch_gradient(theta0, batch, jnp.arange(B) < 3)
+    g1 = _flat(one.grad)
+    np.testing.assert_allclose(z["grad"], g1, rtol=0, atol=1e-4 * np.max(np.abs(g1)))
+    np.testing.assert_allclose(float(z["loss"]), float(one.loss), rtol=1e-5)
+    assert int(z["skipped"]) == 0 and float(z["best"]) < float(z["held"][0])
+    assert np.array_equal(z["full"], z["resumed"])
+
+
 def test_checkpoint_of_another_setting_is_refused(tuner, theta0, tmp_path):
     state = tuner.initial_state(theta0)
     path = save_checkpoint(tmp_path / CHECKPOINT, state, fingerprint(tuner.problem, SETTINGS))

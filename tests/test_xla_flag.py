@@ -1,4 +1,5 @@
-"""The fast-CPU XLA flag and the silenced warp messages, each checked in a fresh interpreter."""
+"""The fast-CPU XLA flags (fusion emitters off, one CPU device per core) and the silenced warp
+messages, each checked in a fresh interpreter."""
 
 from __future__ import annotations
 
@@ -24,10 +25,16 @@ print("FLAGS", nsi_jax.flag_state()["in_effect"])
 """
 
 
-def _run(code: str, xla_flags: str | None) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+def _run(
+    code: str, xla_flags: str | None, devices: str | None = "1"
+) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter with ``XLA_FLAGS`` and ``$NSI_JAX_CPU_DEVICES`` as given
+    (None: unset)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "NSI_JAX_CPU_DEVICES")}
     if xla_flags is not None:
         env["XLA_FLAGS"] = xla_flags
+    if devices is not None:
+        env["NSI_JAX_CPU_DEVICES"] = devices
     env["JAX_PLATFORMS"] = "cpu"
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return subprocess.run(
@@ -87,3 +94,47 @@ def test_flag_is_in_effect():
 
     assert "FLAGS True" in fast.stdout and "FLAGS False" in slow.stdout
     assert ms(slow) > 10 * ms(fast), (ms(slow), ms(fast))
+
+
+_DEVICES = (
+    "import os, warnings\n"
+    "with warnings.catch_warnings(record=True) as w:\n"
+    "    warnings.simplefilter('always')\n"
+    "    import nsi_jax\n"
+    "import jax\n"
+    "from nsi_jax import _xla\n"
+    "print('DEVICES', len(jax.devices()), 'CORES', len(os.sched_getaffinity(0)))\n"
+    "print('ACTION', _xla.devices_state()['action'])\n"
+    "print('WARNINGS', [str(x.message) for x in w])\n"
+)
+
+
+def _devices(p: subprocess.CompletedProcess) -> tuple[int, int, str, str]:
+    assert p.returncode == 0, p.stderr
+    lines = {ln.split()[0]: ln.split(None, 1)[1] for ln in p.stdout.splitlines() if ln.strip()}
+    n, _, cores = lines["DEVICES"].split()
+    return int(n), int(cores), lines["ACTION"], lines["WARNINGS"]
+
+
+def test_one_cpu_device_per_usable_core_by_default():
+    n, cores, action, warned = _devices(_run(_DEVICES, None, devices=None))
+    assert n == cores, (n, cores)
+    assert action == ("added" if cores > 1 else "one") and warned == "[]"
+
+
+def test_cpu_device_count_from_the_environment_or_xla_flags():
+    n, _, action, _ = _devices(_run(_DEVICES, None, devices="3"))
+    assert (n, action) == (3, "added")
+    n, _, action, _ = _devices(_run(_DEVICES, None, devices="1"))
+    assert (n, action) == (1, "one")
+    # a count the user put in XLA_FLAGS wins over both
+    n, _, action, _ = _devices(
+        _run(_DEVICES, "--xla_force_host_platform_device_count=3", devices="1")
+    )
+    assert (n, action) == (3, "user-set")
+
+
+def test_bad_cpu_device_count_warns_and_uses_the_cores():
+    n, cores, _, warned = _devices(_run(_DEVICES, None, devices="zero"))
+    assert n == cores
+    assert "NSI_JAX_CPU_DEVICES='zero' is not a positive integer" in warned, warned

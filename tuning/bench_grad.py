@@ -43,7 +43,7 @@ CHILD = textwrap.dedent(
     tuner = Tuner(prob, settings)
     theta = jax.tree.map(jnp.asarray, prob.param.init_theta(nsi_jax.Gains.default(robot)))
     eps = tuner.minibatch(0)
-    valid = jnp.ones(args["batch"], bool)
+    valid = tuner.layout.valid()
     t1 = time.perf_counter()
     out = tuner.minibatch_gradient(theta, eps, valid)
     jax.block_until_ready(out)

@@ -512,13 +512,11 @@ def prewarm(ctx: Context, evaluator, gradient: bool) -> dict[str, Any]:
     method's in-run compile is a load from the caches; returns the first-call times and
     whether each program was compiled ("exported") or loaded."""
     import jax
-    import jax.numpy as jnp
 
-    s = ctx.settings
     eps = evaluator.minibatch(0)
     fwd = forward_program(ctx)
     t0 = time.perf_counter()
-    jax.block_until_ready(fwd(ctx.theta0, eps, jnp.ones(s.batch, bool)))
+    jax.block_until_ready(fwd(ctx.theta0, eps, evaluator.layout.valid()))
     out: dict[str, Any] = {
         "forward_s": time.perf_counter() - t0,
         "forward_source": fwd.last_source,
@@ -540,6 +538,9 @@ class BlackBox:
 
         from nsi_jax import engine
 
+        from .tuner import EpisodeLayout, place
+
+        self.place = place
         self.ctx, self.run = ctx, run
         self.jax, self.jnp = jax, jnp
         p = ctx.problem
@@ -547,7 +548,9 @@ class BlackBox:
         self.program = forward_program(ctx)
         self.sample = engine.sample_program(p.robot, p.spec, ctx.program_dir)
         self.key = jax.random.key(ctx.settings.seed)
-        self.valid = jnp.ones(ctx.settings.batch, bool)
+        # the same layout as the gradient tuner's: episodes sharded over every device
+        self.layout = EpisodeLayout.over_devices(ctx.settings.batch)
+        self.valid = self.layout.valid()
         self.x0 = jax.device_get(self.param.flatten(ctx.theta0)).astype("float64")
         self.dtype = self.param.flatten(ctx.theta0).dtype
         self.calls = 0
@@ -556,11 +559,12 @@ class BlackBox:
 
     def minibatch(self, step: int):
         jax, jnp = self.jax, self.jnp
-        return self.sample(jax.random.fold_in(self.key, step), jnp.arange(self.ctx.settings.batch))
+        episodes = self.sample(jax.random.fold_in(self.key, step), jnp.arange(self.layout.padded))
+        return self.layout.put(episodes)
 
     def theta(self, x):
-        # committed to the device like θ₀ (see main): one compiled variant per program
-        vec = self.jax.device_put(self.jnp.asarray(x, self.dtype), self.jax.devices()[0])
+        # placed like θ₀ (see main): one compiled variant per program
+        vec = self.place(self.jnp.asarray(x, self.dtype))
         return self.param.unflatten(vec, self.ctx.theta0)
 
     def loss(self, x, episodes) -> float:
@@ -794,7 +798,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from . import objective as obj
     from .params import Parameterization
-    from .tuner import Tuner, TuneSettings
+    from .tuner import Tuner, TuneSettings, place
 
     cma = load_cma() if "cma" in args.method_list else None
     robot = nsi_jax.load_robot(args.robot)
@@ -822,10 +826,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for kind in args.kinds:
         param = Parameterization.for_robot(robot, kind=kind)
         problem = obj.make_problem(robot, param, spec)
-        # θ₀ committed to the device: a jitted update returns committed arrays, and a program
-        # called first with uncommitted and then with committed inputs is compiled twice (the
-        # sharding is part of the lowered program, hence of the XLA cache key)
-        theta0 = jax.device_put(param.init_theta(nsi_jax.Gains.default(robot)), jax.devices()[0])
+        # θ₀ placed like a jitted update's output (tuner.place): a program called first with
+        # uncommitted and then with committed inputs is compiled twice (the sharding is part
+        # of the lowered program, hence of the XLA cache key)
+        theta0 = place(param.init_theta(nsi_jax.Gains.default(robot)))
         evaluator = Tuner(problem, settings, program_dir=program_dir)
         t0 = time.perf_counter()
         start_loss, _ = evaluator.evaluate(theta0)  # compiles the held-out program (untimed)

@@ -113,14 +113,43 @@ def _digest(doc: Any) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
+class EpisodeLayout(NamedTuple):
+    """How a minibatch of ``batch`` episodes lies on the devices: ``padded`` episodes (the
+    next multiple of the device count; the extra ones are simulated and masked out by
+    ``valid``) with the episode axis sharded over the devices (None: one device)."""
+
+    batch: int
+    padded: int
+    sharding: NamedSharding | None
+
+    @classmethod
+    def over_devices(cls, batch: int, devices=None) -> EpisodeLayout:
+        devices = list(jax.devices() if devices is None else devices)
+        if len(devices) == 1:
+            return cls(batch, batch, None)
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("episodes",))
+        padded = -(-batch // len(devices)) * len(devices)
+        return cls(batch, padded, NamedSharding(mesh, PartitionSpec("episodes")))
+
+    def valid(self) -> jax.Array:
+        """True for the ``batch`` episodes that count, False for the padding."""
+        return jnp.arange(self.padded) < self.batch
+
+    def put(self, episodes):
+        return episodes if self.sharding is None else jax.device_put(episodes, self.sharding)
+
+
 def place(tree):
-    """Host or device values as the tuning programs take them: committed to the first
-    device; with several processes (jax.distributed), replicated on every device of every
-    process (global arrays)."""
+    """Host or device values as the tuning programs take them: committed to the device;
+    with several devices, replicated on every one (with several processes, jax.distributed,
+    as global arrays), like the minibatch gradient that the sharded episodes give."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return jax.device_put(tree, devices[0])
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("episodes",))
     if jax.process_count() > 1:
-        mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("episodes",))
         return distributed.replicate(tree, mesh)
-    return jax.device_put(tree, jax.devices()[0])
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
 # -- checkpoints ---------------------------------------------------------------------------
@@ -211,20 +240,14 @@ class Tuner:
         self.multiprocess = jax.process_count() > 1
         if self.multiprocess:
             self.program_dir = None
-        devices = jax.devices()
-        self.ndev = len(devices)
-        if settings.batch % self.ndev:
+        ndev = len(jax.devices())
+        if self.multiprocess and settings.batch % ndev:
             raise ConfigError(
-                f"batch: {settings.batch} episodes do not split over {self.ndev} devices; "
-                f"use a multiple of {self.ndev}"
+                f"batch: {settings.batch} episodes do not split over the {ndev} devices of "
+                f"{jax.process_count()} processes; use a multiple of {ndev}"
             )
-        self.sharding = (
-            NamedSharding(
-                jax.sharding.Mesh(np.asarray(devices), ("episodes",)), PartitionSpec("episodes")
-            )
-            if self.ndev > 1
-            else None
-        )
+        # one process: a batch that does not split over the devices is padded (and masked)
+        self.layout = EpisodeLayout.over_devices(settings.batch)
         p = problem
         # the expensive program (per-episode gradients) does not depend on the risk measure:
         # one serialized entry serves mean and CVaR tuning; the risk weighting is a tiny
@@ -254,12 +277,11 @@ class Tuner:
         key = jax.random.fold_in(self.train_key, step)
         if self.multiprocess:  # each process samples the episodes of its own devices
             return distributed.shard_from_local(
-                lambda a, b: self.sample(key, jnp.arange(a, b)), self.settings.batch, self.sharding
+                lambda a, b: self.sample(key, jnp.arange(a, b)),
+                self.settings.batch,
+                self.layout.sharding,
             )
-        eps = self.sample(key, jnp.arange(self.settings.batch))
-        if self.sharding is not None:
-            eps = jax.device_put(eps, self.sharding)
-        return eps
+        return self.layout.put(self.sample(key, jnp.arange(self.layout.padded)))
 
     def minibatch_gradient(self, theta, episodes, valid) -> GradOutput:
         """Loss and gradient of θ on ``episodes`` under the problem's risk measure."""
@@ -271,8 +293,7 @@ class Tuner:
         return self._combine(self.grad_program(theta, episodes), valid)
 
     def gradient(self, theta, step: int) -> GradOutput:
-        valid = jnp.ones(self.settings.batch, bool)
-        return self.minibatch_gradient(theta, self.minibatch(step), valid)
+        return self.minibatch_gradient(theta, self.minibatch(step), self.layout.valid())
 
     def evaluate(self, theta) -> tuple[float, Any]:
         """Held-out loss and the simulation result of θ on the fixed held-out set."""

@@ -44,6 +44,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import nsi_jax
 from nsi_jax import engine
@@ -66,7 +67,8 @@ def closed_loop_fn(robot, gains, batch: int, chunk: int, steps: int) -> Callable
 
 def raw_physics_fn(robot, batch: int, steps: int) -> Callable[[], object]:
     """(b): ``jit(vmap(lax.scan(mjx.step)))`` with τ = g only (g from the position stage of the
-    previous step), same batch and steps."""
+    previous step), same batch and steps, the batch sharded over the devices as (a) shards
+    its episodes."""
     m = robot.mjx_model
 
     def rollout(q):
@@ -82,6 +84,10 @@ def raw_physics_fn(robot, batch: int, steps: int) -> Callable[[], object]:
     f = jax.jit(jax.vmap(rollout))
     rng = np.random.default_rng(0)
     q = jnp.asarray(robot.q0 + 0.05 * rng.standard_normal((batch, robot.n)), robot.dtype)
+    devices = jax.devices()
+    if len(devices) > 1 and batch % len(devices) == 0:
+        mesh = Mesh(np.asarray(devices), ("episodes",))
+        q = jax.device_put(q, NamedSharding(mesh, PartitionSpec("episodes")))
     return lambda: f(q)
 
 
