@@ -39,7 +39,7 @@ BLOCK = re.compile(
     r"(?:<!-- readme-test: (?P<marker>.*?) -->\n)?```(?P<lang>[a-z]*)\n(?P<body>.*?)```", re.S
 )
 CHECKED = ("bash", "sh", "console", "python")
-SETUP_PROGRAMS = ("python3", ".", "source", "pip", "pytest", "wait")
+SETUP_PROGRAMS = ("python3", ".", "source", "pip", "pytest", "wait", "export")
 SEPARATORS = ("&&", "||", "&", ";", "|")
 FRANKA_FILE = """\
 cartesian_impedance_example_controller:

@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -32,6 +33,7 @@ from tuning import objective as ob
 from tuning.params import Parameterization
 from tuning.tuner import (
     CHECKPOINT,
+    DeviceCountWarning,
     TuneInterrupted,
     Tuner,
     fingerprint,
@@ -315,6 +317,27 @@ def test_tuner_on_two_devices_pads_an_odd_batch(tuner, theta0, batch, tmp_path):
     np.testing.assert_allclose(float(z["loss"]), float(one.loss), rtol=1e-5)
     assert int(z["skipped"]) == 0 and float(z["best"]) < float(z["held"][0])
     assert np.array_equal(z["full"], z["resumed"])
+
+
+def test_resume_on_another_device_count_warns(tuner, theta0, tmp_path):
+    """A checkpoint records its device count; resuming it on another count still works (the
+    same θ comes back) but warns that the bits will differ and how to get them back."""
+    state = tuner.initial_state(theta0)
+    path = save_checkpoint(tmp_path / CHECKPOINT, state, fingerprint(tuner.problem, SETTINGS))
+    with np.load(path) as z:
+        arrays = dict(z)
+    meta = json.loads(bytes(arrays["meta_json"]).decode())
+    assert meta["devices"] == len(jax.devices())
+    fp = fingerprint(tuner.problem, SETTINGS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeviceCountWarning)
+        load_checkpoint(path, state, fp)  # same count: silent
+    meta["devices"] = len(jax.devices()) + 2
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(path, **arrays)
+    with pytest.warns(DeviceCountWarning, match=f"NSI_JAX_CPU_DEVICES={meta['devices']}"):
+        resumed = load_checkpoint(path, state, fp)
+    assert np.array_equal(_flat(resumed.theta), _flat(state.theta))
 
 
 def test_checkpoint_of_another_setting_is_refused(tuner, theta0, tmp_path):

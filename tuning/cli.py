@@ -236,9 +236,18 @@ def _tune(args: argparse.Namespace) -> int:
     state = tuner.initial_state(theta0)
     ckpt = out / CHECKPOINT
     if args.resume:
-        from .tuner import fingerprint, load_checkpoint
+        import warnings
 
-        state = load_checkpoint(ckpt, state, fingerprint(problem, settings))
+        from .tuner import DeviceCountWarning, fingerprint, load_checkpoint
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", DeviceCountWarning)
+            state = load_checkpoint(ckpt, state, fingerprint(problem, settings))
+        for w in caught:
+            if issubclass(w.category, DeviceCountWarning):
+                print(f"nsi-jax: warning: {w.message}", file=sys.stderr)
+            else:  # anything else as Python shows it
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     elif writer:
         base._check_out_dir(out, args.overwrite)
 

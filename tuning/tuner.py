@@ -16,6 +16,7 @@ import hashlib
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -35,6 +36,11 @@ from .objective import GradOutput, Problem, compiled_combine, compiled_episode_g
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
+
+
+class DeviceCountWarning(UserWarning):
+    """A checkpoint resumed on another device count: the run goes on, but its result differs
+    from an uninterrupted one by float32 rounding (the episodes are split differently)."""
 
 
 class TuneInterrupted(NsiJaxError):
@@ -168,6 +174,7 @@ def save_checkpoint(path: Path, state: TuneState, fp: dict[str, Any]) -> Path:
         "skipped": state.skipped,
         "history": state.history,
         "wall_s": state.wall_s,
+        "devices": len(jax.devices()),
     }
     arrays = {f"leaf_{i:03d}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta, default=str).encode(), np.uint8)
@@ -197,6 +204,15 @@ def load_checkpoint(path: Path, template: TuneState, fp: dict[str, Any]) -> Tune
     treedef = jax.tree.structure((template.theta, template.opt_state, template.best_theta))
     if len(leaves) != treedef.num_leaves:
         raise ConfigError(f"--resume: checkpoint '{path}' does not match this parameterization")
+    theirs, ours = meta.get("devices"), len(jax.devices())
+    if theirs is not None and theirs != ours:
+        warnings.warn(
+            f"--resume: checkpoint '{path}' was written with {theirs} devices, this process has "
+            f"{ours}: the result will differ from an uninterrupted run by float32 rounding; "
+            f"for the same bits, resume with NSI_JAX_CPU_DEVICES={theirs}",
+            DeviceCountWarning,
+            stacklevel=2,
+        )
     theta, opt_state, best = place(jax.tree.unflatten(treedef, leaves))
     return TuneState(
         theta=theta,
