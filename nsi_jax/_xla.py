@@ -86,13 +86,15 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def cpu_devices_wanted() -> int:
-    """How many CPU devices nsi_jax asks XLA for: ``$NSI_JAX_CPU_DEVICES`` if set, else the
-    usable cores. A value that is not a positive integer warns and falls back to the cores."""
+def cpu_devices_wanted() -> tuple[int, str]:
+    """How many CPU devices nsi_jax asks XLA for, and why: ``$NSI_JAX_CPU_DEVICES`` if set,
+    else the usable cores. A value that is not a positive integer warns and falls back to the
+    cores."""
     raw = os.environ.get(DEVICES_ENV, "").strip()
     cores = usable_cores()
+    per_core = (cores, f"one per usable core; ${DEVICES_ENV} chooses")
     if not raw:
-        return cores
+        return per_core
     try:
         n = int(raw)
     except ValueError:
@@ -104,8 +106,8 @@ def cpu_devices_wanted() -> int:
             XlaFlagWarning,
             stacklevel=3,
         )
-        return cores
-    return n
+        return per_core
+    return n, f"set by ${DEVICES_ENV}"
 
 
 def ensure_cpu_devices() -> str:
@@ -118,18 +120,15 @@ def ensure_cpu_devices() -> str:
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if DEVICES_FLAG_NAME in flags:
-        _devices_state.update(action="user-set", wanted=None)
+        _devices_state.update(action="user-set", wanted=None, source="the count in XLA_FLAGS")
         return "user-set"
-    n = cpu_devices_wanted()
-    from_env = os.environ.get(DEVICES_ENV, "").strip() == str(n)
-    chooses = f"one per usable core; ${DEVICES_ENV} chooses"
-    source = f"set by ${DEVICES_ENV}" if from_env else chooses
+    n, source = cpu_devices_wanted()
     _devices_state.update(wanted=n, source=source)
     if n == 1:
         _devices_state["action"] = "one"
         return "one"
     if backend_initialized():
-        _devices_state["action"] = "too-late"
+        _devices_state.update(action="too-late", source="jax was initialized first: its count")
         return "too-late"
     os.environ["XLA_FLAGS"] = f"{flags} --{DEVICES_FLAG_NAME}={n}".strip()
     _devices_state["action"] = "added"

@@ -69,14 +69,7 @@ def _info(_args: argparse.Namespace) -> int:
     print(f"mujoco      {mujoco.__version__} (mjx {mujoco.__version__})")
     print(f"numpy       {np.__version__}")
     print(f"devices     {', '.join(str(d) for d in jax.devices())}")
-    dev = _xla.devices_state()
-    how = {
-        "added": dev["source"],
-        "user-set": "the count in XLA_FLAGS",
-        "one": dev["source"],
-        "too-late": "jax was initialized before nsi_jax: its count kept",
-    }.get(str(dev["action"]), str(dev["action"]))
-    print(f"CPU devices {jax.local_device_count('cpu')} ({how})")
+    print(f"CPU devices {jax.local_device_count('cpu')} ({_xla.devices_state()['source']})")
     flag = "in effect" if state["in_effect"] else "NOT in effect"
     print(f"XLA flag    --xla_cpu_use_fusion_emitters=false {flag} ({state['action']})")
     print(f"XLA_FLAGS   {state['XLA_FLAGS'] or '(empty)'}")

@@ -443,9 +443,38 @@ def sample_program(robot: Robot, spec: EpisodeSpec, directory: Path | None) -> C
     return CachedProgram(sampler(spec, robot), f"sample-{robot.name}", key_parts, directory)
 
 
-def _devices_mesh(devices) -> Mesh | None:
+def episode_mesh(devices=None) -> Mesh | None:
+    """The one-axis ("episodes") mesh over ``devices`` (default: all); None for one device."""
     devices = list(jax.devices() if devices is None else devices)
     return Mesh(np.asarray(devices), ("episodes",)) if len(devices) > 1 else None
+
+
+class EpisodeLayout(NamedTuple):
+    """How a batch of ``batch`` episodes lies on the devices: ``padded`` episodes (the next
+    multiple of the device count; the extra ones are simulated, then dropped or masked out by
+    ``valid``) with the episode axis sharded over ``mesh`` (None: one device)."""
+
+    batch: int
+    padded: int
+    mesh: Mesh | None
+
+    @classmethod
+    def over_devices(cls, batch: int, devices=None) -> EpisodeLayout:
+        mesh = episode_mesh(devices)
+        ndev = 1 if mesh is None else mesh.devices.size
+        return cls(batch, -(-batch // ndev) * ndev, mesh)
+
+    @property
+    def sharding(self) -> NamedSharding | None:
+        return None if self.mesh is None else NamedSharding(self.mesh, PartitionSpec("episodes"))
+
+    def valid(self) -> jax.Array:
+        """True for the ``batch`` episodes that count, False for the padding."""
+        return jnp.arange(self.padded) < self.batch
+
+    def put(self, episodes):
+        """``episodes`` (``padded`` of them) sharded over the mesh."""
+        return episodes if self.mesh is None else jax.device_put(episodes, self.sharding)
 
 
 def simulate(
@@ -480,10 +509,8 @@ def simulate(
     if chunk_size < 1 or decimate < 1:
         raise ConfigError("chunk_size and decimate must be >= 1")
     push_body_ids(robot, spec)  # unknown body names fail here, before any compile
-    mesh = _devices_mesh(devices)
-    ndev = 1 if mesh is None else mesh.devices.size
-    chunk = min(chunk_size, n_episodes)
-    chunk = -(-chunk // ndev) * ndev
+    layout = EpisodeLayout.over_devices(min(chunk_size, n_episodes), devices)
+    mesh, sharding, chunk = layout.mesh, layout.sharding, layout.padded
     if program_dir == "auto":
         program_dir = cache.program_dir()
     # several processes: the serialized-program cache is bypassed (traced here; JAX's
@@ -492,7 +519,6 @@ def simulate(
     program_dir = None if program_dir is None or multi else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
-    sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec("episodes"))
     if multi:
         gains = distributed.replicate(gains, mesh)
     outs, eps_all = [], []
@@ -510,9 +536,7 @@ def simulate(
             if progress is not None:
                 progress(start + count, n_episodes)
             continue
-        eps = sample_chunk(key, jnp.arange(start, start + chunk))
-        if sharding is not None:
-            eps = jax.device_put(eps, sharding)
+        eps = layout.put(sample_chunk(key, jnp.arange(start, start + chunk)))
         out = fn(gains, eps)
         out = jax.tree.map(lambda x, c=count: np.asarray(x)[:c], out)
         outs.append(out)

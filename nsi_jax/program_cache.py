@@ -230,20 +230,17 @@ class CachedProgram:
         _USED.append(path)
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
-        single = environment()["device_count"] == 1
-        # several devices, one process: each input moved to where the program takes it (a
-        # replicated input, e.g. gains that a jitted function committed to device 0, is
-        # copied to every device; an input already in place is not copied)
-        placed = None if single or jax.process_count() > 1 else compiled.input_shardings[0]
+        # one process: each input moved to where the program takes it, committed or not (one
+        # compiled executable; with several devices a replicated input, e.g. gains a jitted
+        # function committed to device 0, is copied to every device; one in place is not)
+        placed = None if jax.process_count() > 1 else list(compiled.input_shardings[0])
 
         def run(call_args):
             leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
             if len(leaves) != len(in_impls):
                 raise ValueError(f"{self.name}: program called with a different input structure")
-            if single:  # committed or not, every input the same way: one compiled executable
-                leaves = jax.device_put(leaves, jax.devices()[0])
-            elif placed is not None:
-                leaves = jax.device_put(leaves, list(placed))
+            if placed is not None:
+                leaves = jax.device_put(leaves, placed)
             outs = compiled(*leaves)
             outs = [_from_data(x, impl) for x, impl in zip(outs, out_impls, strict=True)]
             return jax.tree.unflatten(out_tree, outs)

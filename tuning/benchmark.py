@@ -538,7 +538,7 @@ class BlackBox:
 
         from nsi_jax import engine
 
-        from .tuner import EpisodeLayout, place
+        from .tuner import place
 
         self.place = place
         self.ctx, self.run = ctx, run
@@ -549,7 +549,7 @@ class BlackBox:
         self.sample = engine.sample_program(p.robot, p.spec, ctx.program_dir)
         self.key = jax.random.key(ctx.settings.seed)
         # the same layout as the gradient tuner's: episodes sharded over every device
-        self.layout = EpisodeLayout.over_devices(ctx.settings.batch)
+        self.layout = engine.EpisodeLayout.over_devices(ctx.settings.batch)
         self.valid = self.layout.valid()
         self.x0 = jax.device_get(self.param.flatten(ctx.theta0)).astype("float64")
         self.dtype = self.param.flatten(ctx.theta0).dtype

@@ -119,40 +119,13 @@ def _digest(doc: Any) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
-class EpisodeLayout(NamedTuple):
-    """How a minibatch of ``batch`` episodes lies on the devices: ``padded`` episodes (the
-    next multiple of the device count; the extra ones are simulated and masked out by
-    ``valid``) with the episode axis sharded over the devices (None: one device)."""
-
-    batch: int
-    padded: int
-    sharding: NamedSharding | None
-
-    @classmethod
-    def over_devices(cls, batch: int, devices=None) -> EpisodeLayout:
-        devices = list(jax.devices() if devices is None else devices)
-        if len(devices) == 1:
-            return cls(batch, batch, None)
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("episodes",))
-        padded = -(-batch // len(devices)) * len(devices)
-        return cls(batch, padded, NamedSharding(mesh, PartitionSpec("episodes")))
-
-    def valid(self) -> jax.Array:
-        """True for the ``batch`` episodes that count, False for the padding."""
-        return jnp.arange(self.padded) < self.batch
-
-    def put(self, episodes):
-        return episodes if self.sharding is None else jax.device_put(episodes, self.sharding)
-
-
 def place(tree):
     """Host or device values as the tuning programs take them: committed to the device;
     with several devices, replicated on every one (with several processes, jax.distributed,
     as global arrays), like the minibatch gradient that the sharded episodes give."""
-    devices = jax.devices()
-    if len(devices) == 1:
-        return jax.device_put(tree, devices[0])
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("episodes",))
+    mesh = engine.episode_mesh()
+    if mesh is None:
+        return jax.device_put(tree, jax.devices()[0])
     if jax.process_count() > 1:
         return distributed.replicate(tree, mesh)
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
@@ -263,7 +236,7 @@ class Tuner:
                 f"{jax.process_count()} processes; use a multiple of {ndev}"
             )
         # one process: a batch that does not split over the devices is padded (and masked)
-        self.layout = EpisodeLayout.over_devices(settings.batch)
+        self.layout = engine.EpisodeLayout.over_devices(settings.batch)
         p = problem
         # the expensive program (per-episode gradients) does not depend on the risk measure:
         # one serialized entry serves mean and CVaR tuning; the risk weighting is a tiny

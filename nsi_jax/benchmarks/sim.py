@@ -44,7 +44,6 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import nsi_jax
 from nsi_jax import engine
@@ -84,10 +83,9 @@ def raw_physics_fn(robot, batch: int, steps: int) -> Callable[[], object]:
     f = jax.jit(jax.vmap(rollout))
     rng = np.random.default_rng(0)
     q = jnp.asarray(robot.q0 + 0.05 * rng.standard_normal((batch, robot.n)), robot.dtype)
-    devices = jax.devices()
-    if len(devices) > 1 and batch % len(devices) == 0:
-        mesh = Mesh(np.asarray(devices), ("episodes",))
-        q = jax.device_put(q, NamedSharding(mesh, PartitionSpec("episodes")))
+    layout = engine.EpisodeLayout.over_devices(batch)
+    if layout.padded == batch:  # (a) pads its chunk; (b) shards only a batch that splits
+        q = layout.put(q)
     return lambda: f(q)
 
 
