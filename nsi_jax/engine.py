@@ -536,7 +536,9 @@ def simulate(
             if progress is not None:
                 progress(start + count, n_episodes)
             continue
-        eps = layout.put(sample_chunk(key, jnp.arange(start, start + chunk)))
+        # sampled where it is simulated: the indices are sharded, so are the episodes
+        idx = layout.put(np.arange(start, start + chunk, dtype=np.int32))
+        eps = layout.put(sample_chunk(key, idx))
         out = fn(gains, eps)
         out = jax.tree.map(lambda x, c=count: np.asarray(x)[:c], out)
         outs.append(out)

@@ -9,9 +9,10 @@ rebuilt with a :class:`ProgramCacheWarning`; it never fails a run. The deseriali
 then compiled through JAX's persistent cache, so a warm start costs a file read and a cache
 load; :func:`prefetch` does both in a background thread (XLA releases the GIL while it loads
 an executable) while the command still imports and loads its robot, with :func:`remember` /
-:func:`recall` naming the entries a command line used last time. The program run is the same
-with and without a cache folder: the exported StableHLO of the same jitted function (tests
-check bit-identical results).
+:func:`recall` naming the entries a command line used last time (a program whose inputs are
+sharded over this process's devices is compiled for the placement it was exported with).
+The program run is the same with and without a cache folder: the exported StableHLO of the
+same jitted function (tests check bit-identical results).
 
 Key ingredients: the caller's (e.g. robot model digest, episode spec, controller config, chunk
 size), the input shapes, dtypes, shardings and pytree structure, the device platform and
@@ -41,6 +42,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 MAGIC = b"NSIPROG1\n"
 SUFFIX = ".nsiprog"
@@ -268,6 +270,7 @@ class CachedProgram:
         exported = jax.export.export(jax.jit(flat_fn))(*avals)
         return {
             "serialized": bytes(exported.serialize()),
+            "placement": _placement(avals),
             "in_key_impls": in_impls,
             "out_key_impls": captured["out_key_impls"],
             "out_tree": captured["out_tree"],
@@ -339,12 +342,43 @@ def _read_entry(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return header, pickle.loads(body)
 
 
+def _placement(avals) -> dict[str, Any] | None:
+    """How the inputs ``avals`` lie on the devices: the mesh's axis names and sizes and each
+    input's partition spec (None: not placed), so that :func:`prefetch` can compile the
+    program for the same placement before the call; None when no input is sharded."""
+    meshes = [a.sharding.mesh for a in avals if isinstance(a.sharding, NamedSharding)]
+    if not meshes:
+        return None
+    return {
+        "axis_names": list(meshes[0].axis_names),
+        "axis_sizes": list(meshes[0].axis_sizes),
+        "specs": [
+            tuple(a.sharding.spec) if isinstance(a.sharding, NamedSharding) else None for a in avals
+        ],
+    }
+
+
 def _compile(entry: Mapping[str, Any], avals=None):
     """The entry's StableHLO compiled (through JAX's persistent cache) for inputs ``avals``
-    (default: the exported program's own, unplaced)."""
+    (default: the exported program's own, placed as the inputs it was exported for, over this
+    process's devices in their order)."""
     exported = jax.export.deserialize(entry["serialized"])
     if avals is None:
-        avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.in_avals]
+        shardings = [None] * len(exported.in_avals)
+        placed = entry.get("placement")
+        if placed is not None:
+            sizes = tuple(placed["axis_sizes"])
+            if jax.process_count() > 1 or int(np.prod(sizes)) != jax.device_count():
+                raise ValueError(f"placed over {sizes} devices; this process has others")
+            mesh = Mesh(np.asarray(jax.devices()).reshape(sizes), tuple(placed["axis_names"]))
+            shardings = [
+                None if spec is None else NamedSharding(mesh, PartitionSpec(*spec))
+                for spec in placed["specs"]
+            ]
+        avals = [
+            jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+            for a, s in zip(exported.in_avals, shardings, strict=True)
+        ]
     return jax.jit(exported.call).lower(*avals).compile()
 
 
@@ -376,8 +410,6 @@ def prefetch(paths) -> None:
         def work(p=p, fut=fut):
             try:
                 header, entry = _read_entry(p)
-                if any("sharding" in x for x in header["ingredients"]["inputs"]):
-                    raise ValueError("inputs placed over several devices: the call compiles")
                 fut.set_result((header["ingredients"], entry, _compile(entry)))
             except Exception as e:  # the first call reads the file itself and reports it
                 fut.set_exception(e)

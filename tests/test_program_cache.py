@@ -7,6 +7,8 @@ episode program of the engine through the cache and compares it with the traced 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import subprocess
 import sys
 import warnings
@@ -265,6 +267,66 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     with pytest.warns(ProgramCacheWarning, match="ingredients differ"):
         other(*args)
     assert other.last_source == "exported" and not other.last_prefetched
+
+
+_SHARDED_PREFETCH = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from jax._src import monitoring
+from nsi_jax import cache, engine, program_cache
+from nsi_jax.program_cache import CachedProgram
+
+folder, mode = sys.argv[1], sys.argv[2]
+cache.enable(folder)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+counts = {"hits": 0, "misses": 0}
+names = {"/jax/compilation_cache/cache_hits": "hits",
+         "/jax/compilation_cache/cache_misses": "misses"}
+def count(event, **_):
+    if event in names:
+        counts[names[event]] += 1
+monitoring.register_event_listener(count)
+prog = CachedProgram(
+    jax.jit(lambda w, x: jnp.tanh(x * w[0]) + x.sum(axis=1, keepdims=True)),
+    "sharded", {"v": 1}, cache.program_dir())
+layout = engine.EpisodeLayout.over_devices(6)
+x = layout.put(np.arange(24, dtype=np.float32).reshape(6, 4) / 10)
+w = jnp.asarray([0.5, 2.0], jnp.float32)  # replicated: committed to no device
+if mode == "prefetch":
+    program_cache.prefetch(program_cache.recall(cache.program_dir(), {"c": 1}))
+out = prog(w, x)
+program_cache.remember(cache.program_dir(), {"c": 1})
+print(json.dumps({"devices": len(jax.devices()), "source": prog.last_source,
+                  "prefetched": prog.last_prefetched, "counts": counts,
+                  "sharding": str(out.sharding.spec), "out": np.asarray(out).tolist()}))
+"""
+
+
+def test_prefetch_of_a_program_sharded_over_two_devices(tmp_path):
+    """With one CPU device per core (the default), the episode program's inputs are sharded;
+    its prefetch must compile it for that placement, the same XLA program as the call's (a
+    hit in JAX's persistent cache the first run filled: before this, a miss that recompiled),
+    and hand it to the first call, which then gives the first run's result bit for bit."""
+    env = {**os.environ, "NSI_JAX_CPU_DEVICES": "2"}
+
+    def run(mode):
+        p = subprocess.run(
+            [sys.executable, "-c", _SHARDED_PREFETCH, str(tmp_path), mode],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert p.returncode == 0, p.stderr[-2000:]
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    first, second = run("first"), run("prefetch")
+    assert first["devices"] == second["devices"] == 2
+    assert first["source"] == "exported" and not first["prefetched"]
+    assert second["source"] == "loaded" and second["prefetched"]
+    assert second["counts"]["misses"] == 0 and second["counts"]["hits"] >= 1, second
+    assert second["sharding"] == first["sharding"] == "P('episodes',)"
+    assert second["out"] == first["out"]
 
 
 _EXIT_DURING_PREFETCH = """
