@@ -476,6 +476,13 @@ class EpisodeLayout(NamedTuple):
         """``episodes`` (``padded`` of them) sharded over the mesh."""
         return episodes if self.mesh is None else jax.device_put(episodes, self.sharding)
 
+    def sample(self, sample_fn: Callable, key: jax.Array, start: int = 0):
+        """Episodes ``start … start + padded − 1`` drawn by ``sample_fn(key, indices)`` where
+        they will run: the indices are sharded over the mesh, and so are the episodes (no
+        copy from one device to the others, no resharding program to compile)."""
+        idx = self.put(np.arange(start, start + self.padded, dtype=np.int32))
+        return self.put(sample_fn(key, idx))
+
 
 def simulate(
     robot: Robot,
@@ -536,9 +543,7 @@ def simulate(
             if progress is not None:
                 progress(start + count, n_episodes)
             continue
-        # sampled where it is simulated: the indices are sharded, so are the episodes
-        idx = layout.put(np.arange(start, start + chunk, dtype=np.int32))
-        eps = layout.put(sample_chunk(key, idx))
+        eps = layout.sample(sample_chunk, key, start)
         out = fn(gains, eps)
         out = jax.tree.map(lambda x, c=count: np.asarray(x)[:c], out)
         outs.append(out)

@@ -558,9 +558,7 @@ class BlackBox:
         self.warm_s: list[float] = []
 
     def minibatch(self, step: int):
-        jax, jnp = self.jax, self.jnp
-        episodes = self.sample(jax.random.fold_in(self.key, step), jnp.arange(self.layout.padded))
-        return self.layout.put(episodes)
+        return self.layout.sample(self.sample, self.jax.random.fold_in(self.key, step))
 
     def theta(self, x):
         # placed like θ₀ (see main): one compiled variant per program

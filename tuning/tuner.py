@@ -270,7 +270,7 @@ class Tuner:
                 self.settings.batch,
                 self.layout.sharding,
             )
-        return self.layout.put(self.sample(key, jnp.arange(self.layout.padded)))
+        return self.layout.sample(self.sample, key)
 
     def minibatch_gradient(self, theta, episodes, valid) -> GradOutput:
         """Loss and gradient of θ on ``episodes`` under the problem's risk measure."""
