@@ -476,6 +476,15 @@ class EpisodeLayout(NamedTuple):
         """``episodes`` (``padded`` of them) sharded over the mesh."""
         return episodes if self.mesh is None else jax.device_put(episodes, self.sharding)
 
+    def replicate(self, tree):
+        """``tree`` (e.g. gains) on every device of the mesh: one placement whatever device
+        the caller's arrays are on, so a program is compiled (and cached) once for it."""
+        return (
+            tree
+            if self.mesh is None
+            else jax.device_put(tree, NamedSharding(self.mesh, PartitionSpec()))
+        )
+
     def sample(self, sample_fn: Callable, key: jax.Array, start: int = 0):
         """Episodes ``start … start + padded − 1`` drawn by ``sample_fn(key, indices)`` where
         they will run: the indices are sharded over the mesh, and so are the episodes (no
@@ -526,8 +535,8 @@ def simulate(
     program_dir = None if program_dir is None or multi else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
-    if multi:
-        gains = distributed.replicate(gains, mesh)
+    # replicated: gains from a file and the tuner's replicated θ run the same program
+    gains = distributed.replicate(gains, mesh) if multi else layout.replicate(gains)
     outs, eps_all = [], []
     for start in range(0, n_episodes, chunk):
         count = min(chunk, n_episodes - start)

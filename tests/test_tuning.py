@@ -260,7 +260,7 @@ def test_tuner_lowers_the_loss_and_resumes_bit_exactly(tuner, theta0, tmp_path):
 
 
 _TWO_DEVICES = """
-import dataclasses, sys
+import dataclasses, glob, sys
 import numpy as np
 import nsi_jax, jax, jax.numpy as jnp
 sys.path.insert(0, {tests!r})
@@ -272,7 +272,7 @@ assert len(jax.devices()) == 2, jax.devices()
 robot = nsi_jax.load_robot("panda")
 problem = ob.make_problem(robot, Parameterization.for_robot(robot), short_tuning_spec())
 settings = dataclasses.replace(short_tuning_settings(), batch=3, heldout=3)
-tuner = Tuner(problem, settings)
+tuner = Tuner(problem, settings, program_dir={pdir!r})
 theta0 = jax.tree.map(jnp.asarray, problem.param.init_theta(nsi_jax.Gains.default(robot)))
 flat = lambda t: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(t)])
 g = tuner.gradient(theta0, 0)
@@ -288,9 +288,14 @@ except TuneInterrupted:
 fp = fingerprint(problem, settings)
 resumed = tuner.run(load_checkpoint(ckpt, tuner.initial_state(theta0), fp))
 held = [h["heldout_loss"] for h in full.history if "heldout_loss" in h]
+# the held-out set of unplaced start gains (as tune reports 'before') runs the program the
+# evaluations of the replicated θ compiled
+again, _ = tuner.evaluate(theta0)
+n_episode_programs = len(glob.glob({pdir!r} + "/episodes-*"))
 np.savez({out!r}, padded=tuner.layout.padded, loss=float(g.loss), grad=flat(g.grad),
          full=flat(full.theta), resumed=flat(resumed.theta), held=np.asarray(held),
-         best=full.best_loss, skipped=full.skipped)
+         best=full.best_loss, skipped=full.skipped, again=again,
+         n_episode_programs=n_episode_programs)
 """
 
 
@@ -298,13 +303,17 @@ def test_tuner_on_two_devices_pads_an_odd_batch(tuner, theta0, batch, tmp_path):
     """$NSI_JAX_CPU_DEVICES=2 in a fresh process: a batch of 3 episodes is padded to 4 (one per
     device pair) and masked, so its gradient equals this process's one-device gradient of the
     same 4 episodes with the 4th masked out; the tune runs (loss down) and resumes bit-exactly
-    there too. Tolerance: each device computes 2 episodes instead of 4 side by side and the
-    episode sum is reduced across devices, so float32 rounding differs (rtol 1e-4 of max |g|)."""
+    there too, and the held-out set runs one episode program for the start gains (on one
+    device) and the tuner's replicated θ. Tolerance: each device computes 2 episodes instead
+    of 4 side by side and the episode sum is reduced across devices, so float32 rounding
+    differs (rtol 1e-4 of max |g|)."""
     out, ckpt = tmp_path / "two.npz", tmp_path / CHECKPOINT
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["NSI_JAX_CPU_DEVICES"] = "2"
     env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)
-    code = _TWO_DEVICES.format(tests=str(ROOT / "tests"), out=str(out), ckpt=str(ckpt))
+    code = _TWO_DEVICES.format(
+        tests=str(ROOT / "tests"), out=str(out), ckpt=str(ckpt), pdir=str(tmp_path / "programs")
+    )
     p = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1200
     )
@@ -317,6 +326,9 @@ def test_tuner_on_two_devices_pads_an_odd_batch(tuner, theta0, batch, tmp_path):
     np.testing.assert_allclose(float(z["loss"]), float(one.loss), rtol=1e-5)
     assert int(z["skipped"]) == 0 and float(z["best"]) < float(z["held"][0])
     assert np.array_equal(z["full"], z["resumed"])
+    # one episode program for gains on one device and replicated gains, same held-out loss
+    assert int(z["n_episode_programs"]) == 1
+    assert float(z["again"]) == float(z["held"][0])
 
 
 def test_resume_on_another_device_count_warns(tuner, theta0, tmp_path):
