@@ -272,7 +272,7 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
 _SHARDED_PREFETCH = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
-from jax._src import monitoring
+import jax.monitoring as monitoring
 from nsi_jax import cache, engine, program_cache
 from nsi_jax.program_cache import CachedProgram
 
