@@ -330,11 +330,12 @@ def test_bench_startup_summary_on_fake_numbers():
     assert b["other"] == pytest.approx(10.0 - 0.5 - (2.0 + 0.2 + 6.0 + 1.0))
     assert g["whole_env_steps_per_s"] == pytest.approx(1024 * 1000 / 32.0)  # 32,000
     assert g["whole_over_steady"] == pytest.approx(0.8) and g["ok"]
+    assert g["fixed_s"] == pytest.approx(32.0 - 1024 * 1000 / 40_000.0)  # 6.4 s not simulating
 
     text = startup.format_table(s)
     assert "40.0 s" in text and "10.0 s" in text and "median of 3" in text
     assert "0.25" in text and "0.80" in text and "32,000 env-steps/s" in text
-    assert "40,000 env-steps/s" in text
+    assert "40,000 env-steps/s" in text and "6.40 s" in text
     assert text.count("NO") == 2 and "yes" in text
     assert "<= 30 s" in text and "<= 8 s" in text and ">= 0.8" in text
     assert "XLA compile or cache load" in text and "2/2" in text

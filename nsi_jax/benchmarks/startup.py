@@ -13,7 +13,9 @@ cache the command keeps starts empty, and the user's own cache is never touched)
 3. large: ``--episodes N --duration T`` (1024 × 1 s) once to fill the cache for that size, then
    once warm; its whole-process throughput (episodes × steps ÷ process wall time) is compared
    with the in-process steady throughput of the same warm run (metrics.json's
-   ``env_steps_per_s_after_first_chunk``: the chunks after the first, compile excluded).
+   ``env_steps_per_s_after_first_chunk``: the chunks after the first, compile excluded), and
+   the seconds the warm process spends besides simulating at that rate are printed (start-up,
+   loading the programs, writing, exit: what the ratio charges, whatever the steady rate).
 
 Prints the times next to each other with their ratios and the targets of issue 8 (tiny cold
 ≤ 30 s, tiny warm ≤ 8 s, whole process ≥ 0.8 × in-process steady), then where the tiny runs'
@@ -230,6 +232,9 @@ def summarize(raw: dict[str, Any]) -> dict[str, Any]:
         whole = lw["episodes"] * lw["steps"] / lw["wall_s"]
         steady = lw["wall_times_s"].get("env_steps_per_s_after_first_chunk")
         ratio = whole / steady if steady else None
+        # the seconds the process spends besides simulating at the steady rate: start-up,
+        # loading the programs, writing the outputs, exit (what the ratio charges)
+        fixed = lw["wall_s"] - lw["episodes"] * lw["steps"] / steady if steady else None
         s["large"] = {
             "episodes": lw["episodes"],
             "duration_s": lw["duration_s"],
@@ -238,6 +243,7 @@ def summarize(raw: dict[str, Any]) -> dict[str, Any]:
             "whole_env_steps_per_s": whole,
             "steady_env_steps_per_s": steady,
             "whole_over_steady": ratio,
+            "fixed_s": fixed,
             "ok": ratio is not None and ratio >= TARGETS["whole_over_steady"],
         }
     return s
@@ -289,6 +295,12 @@ def format_table(s: dict[str, Any]) -> str:
                 _num(g["whole_over_steady"], ".2f"),
                 ">= 0.8",
                 _ok(g["ok"]),
+            ),
+            (
+                "  not simulating: start-up, loading, writing, exit",
+                f"{_num(g['fixed_s'], '.2f')} s",
+                "",
+                "",
             ),
         ]
     lines = _aligned(rows, ("<", ">", "<", "<"))
