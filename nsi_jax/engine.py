@@ -449,6 +449,17 @@ def episode_mesh(devices=None) -> Mesh | None:
     return Mesh(np.asarray(devices), ("episodes",)) if len(devices) > 1 else None
 
 
+def replicate(tree, mesh: Mesh | None):
+    """``tree`` (e.g. gains, θ) on every device of ``mesh``: one placement whatever device the
+    caller's arrays are on, so a program is compiled (and cached) once for it. With several
+    processes, global arrays (:func:`nsi_jax.distributed.replicate`); no mesh: as it is."""
+    if mesh is None:
+        return tree
+    if jax.process_count() > 1:
+        return distributed.replicate(tree, mesh)
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
 class EpisodeLayout(NamedTuple):
     """How a batch of ``batch`` episodes lies on the devices: ``padded`` episodes (the next
     multiple of the device count; the extra ones are simulated, then dropped or masked out by
@@ -475,15 +486,6 @@ class EpisodeLayout(NamedTuple):
     def put(self, episodes):
         """``episodes`` (``padded`` of them) sharded over the mesh."""
         return episodes if self.mesh is None else jax.device_put(episodes, self.sharding)
-
-    def replicate(self, tree):
-        """``tree`` (e.g. gains) on every device of the mesh: one placement whatever device
-        the caller's arrays are on, so a program is compiled (and cached) once for it."""
-        return (
-            tree
-            if self.mesh is None
-            else jax.device_put(tree, NamedSharding(self.mesh, PartitionSpec()))
-        )
 
     def sample(self, sample_fn: Callable, key: jax.Array, start: int = 0):
         """Episodes ``start … start + padded − 1`` drawn by ``sample_fn(key, indices)`` where
@@ -536,7 +538,7 @@ def simulate(
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
     # replicated: gains from a file and the tuner's replicated θ run the same program
-    gains = distributed.replicate(gains, mesh) if multi else layout.replicate(gains)
+    gains = replicate(gains, mesh)
     outs, eps_all = [], []
     for start in range(0, n_episodes, chunk):
         count = min(chunk, n_episodes - start)

@@ -24,7 +24,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from nsi_jax import cache, distributed, engine
 from nsi_jax.errors import ConfigError, NsiJaxError
@@ -126,9 +125,7 @@ def place(tree):
     mesh = engine.episode_mesh()
     if mesh is None:
         return jax.device_put(tree, jax.devices()[0])
-    if jax.process_count() > 1:
-        return distributed.replicate(tree, mesh)
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    return engine.replicate(tree, mesh)
 
 
 # -- checkpoints ---------------------------------------------------------------------------
