@@ -33,7 +33,7 @@ from .dynamics import coriolis_times, gravity_torque, terms
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .errors import ConfigError
 from .gains import Gains
-from .program_cache import CachedProgram, robot_digest
+from .program_cache import CachedProgram, program_jit, robot_digest
 from .robot import Robot
 from .sim import ee_wrench_to_xfrc
 from .target import Target
@@ -413,7 +413,7 @@ def carry_bytes(robot: Robot, spec: EpisodeSpec) -> int:
 @functools.lru_cache(maxsize=16)
 def compiled_batch(robot: Robot, spec: EpisodeSpec, config: ControllerConfig, decimate: int):
     """``jit(vmap(episode))`` taking (gains, episodes); cached per static configuration."""
-    return jax.jit(jax.vmap(episode_fn(robot, spec, config, decimate), in_axes=(None, 0)))
+    return program_jit(jax.vmap(episode_fn(robot, spec, config, decimate), in_axes=(None, 0)))
 
 
 @functools.lru_cache(maxsize=16)

@@ -19,6 +19,7 @@ import numpy as np
 
 from .config import from_dict, load_yaml, to_dict
 from .errors import ConfigError
+from .program_cache import program_jit
 from .robot import Robot
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
@@ -327,4 +328,4 @@ def sampler(spec: EpisodeSpec, robot: Robot):
     def f(key, idx):
         return jax.vmap(lambda i: sample_one(jax.random.fold_in(key, i), spec, robot))(idx)
 
-    return jax.jit(f)
+    return program_jit(f)

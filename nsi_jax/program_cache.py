@@ -96,9 +96,31 @@ def _version(dist: str) -> str:
         return "absent"
 
 
+# XLA options of every nsi_jax program; the jitted function (``program_jit``) and its
+# serialized copy (``_compile``) compile alike, so results do not depend on the cache folder.
+# XLA's while-loop-invariant code motion is off: it hoists loop-invariant work out of the time
+# scans, and once a per-episode invariant (the held pose, a push's parameters) meets MJX's
+# kinematics in the step, the hoisting leaves XLA fusing MJX's quaternion chains into many
+# consumers, each recomputing them (fused instructions per step 11.9k -> 20.4k). Measured on a
+# 2-core machine, 1024 episodes x 200 steps, 2 CPU devices: the closed loop 276k -> 397-404k
+# env-steps/s (raw ``mjx.step`` 493k, unchanged); the tuning gradient unchanged (0.50 vs
+# 0.52 s at 64 x 300). Results move by float32 rounding (XLA fuses differently).
+COMPILER_OPTIONS: dict[str, str] = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
+
+
+def program_jit(fn: Callable, **kwargs) -> Callable:
+    """``jax.jit`` with :data:`COMPILER_OPTIONS`: how nsi_jax jits the programs it runs
+    (a :class:`CachedProgram` compiles its serialized copy with the same options)."""
+    return jax.jit(fn, compiler_options=COMPILER_OPTIONS, **kwargs)
+
+
 def environment() -> dict[str, Any]:
     """The ingredients of every key that do not come from the caller."""
-    return {**_static_environment(), "x64": bool(jax.config.read("jax_enable_x64"))}
+    return {
+        **_static_environment(),
+        "x64": bool(jax.config.read("jax_enable_x64")),
+        "compiler_options": COMPILER_OPTIONS,
+    }
 
 
 @functools.lru_cache(maxsize=1)
@@ -156,8 +178,8 @@ class CachedProgram:
     """A jitted function of pytrees, run through a serialized copy kept in ``directory``.
 
     Args:
-      fn: the jitted function (``jax.jit(...)``); its inputs and outputs are pytrees of
-        arrays (typed PRNG keys allowed).
+      fn: the jitted function (:func:`program_jit`, so that it compiles as the serialized
+        copy does); its inputs and outputs are pytrees of arrays (typed PRNG keys allowed).
       name: a readable prefix of the cache file names (e.g. ``"episodes-panda"``).
       key_parts: JSON-serializable description of everything ``fn`` closes over that changes
         the traced program (the caller knows it: robot digest, spec, config, ...).
@@ -253,12 +275,15 @@ class CachedProgram:
         leaves, in_tree = jax.tree.flatten(args)
         in_impls = [str(jax.random.key_impl(x)) if _is_key(x) else None for x in leaves]
         captured: dict[str, Any] = {}
+        # traced inside the export's own jit: the function under a program_jit (options may
+        # only sit on the outermost jit; the export's copy compiles with them in _compile)
+        fn = getattr(self.fn, "__wrapped__", self.fn)
 
         def flat_fn(*data):
             call_args = jax.tree.unflatten(
                 in_tree, [_from_data(x, impl) for x, impl in zip(data, in_impls, strict=True)]
             )
-            out = self.fn(*call_args)
+            out = fn(*call_args)
             out_leaves, out_tree = jax.tree.flatten(out)
             captured["out_tree"] = out_tree
             captured["out_key_impls"] = [
@@ -379,7 +404,7 @@ def _compile(entry: Mapping[str, Any], avals=None):
             jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
             for a, s in zip(exported.in_avals, shardings, strict=True)
         ]
-    return jax.jit(exported.call).lower(*avals).compile()
+    return jax.jit(exported.call).lower(*avals).compile(compiler_options=COMPILER_OPTIONS)
 
 
 # -- warm starts in the background ------------------------------------------------------------

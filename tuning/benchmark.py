@@ -492,15 +492,13 @@ def _first_and_warm(first: float, warm: Sequence[float]) -> float:
 def forward_program(ctx: Context):
     """The forward minibatch loss ``(θ, episodes, valid) -> (loss, terms)``, jitted, through
     the serialized-program cache (a fresh object: its load/compile is the caller's cost)."""
-    import jax
-
-    from nsi_jax.program_cache import CachedProgram
+    from nsi_jax.program_cache import CachedProgram, program_jit
 
     from .objective import loss_fn
 
     p = ctx.problem
     return CachedProgram(
-        jax.jit(loss_fn(p)),
+        program_jit(loss_fn(p)),
         f"loss-{p.robot.name}",
         dict(p.key_parts(), program="forward-loss"),
         ctx.program_dir,

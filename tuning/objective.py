@@ -40,6 +40,7 @@ from nsi_jax.controller import ControllerConfig
 from nsi_jax.episodes import EpisodeSpec, PushSpec, RandomizationSpec, SensingSpec, TimingSpec
 from nsi_jax.errors import ConfigError
 from nsi_jax.metrics import EpisodeMetrics
+from nsi_jax.program_cache import program_jit
 from nsi_jax.robot import Robot
 
 from .params import Parameterization, Theta
@@ -354,7 +355,7 @@ def heldout_loss(problem: Problem, metrics: EpisodeMetrics) -> tuple[float, Loss
 
 @functools.lru_cache(maxsize=8)
 def _compiled_episode_grads(problem: Problem, mode: str):
-    return jax.jit(episode_grads_fn(problem, mode))
+    return program_jit(episode_grads_fn(problem, mode))
 
 
 def compiled_episode_grads(problem: Problem, mode: str = "reverse"):
