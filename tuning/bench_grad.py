@@ -29,6 +29,7 @@ CHILD = textwrap.dedent(
     t0 = time.perf_counter()
     import nsi_jax, jax, jax.numpy as jnp
     from nsi_jax import cache, engine
+    from nsi_jax.program_cache import program_jit
     from tuning import objective as ob
     from tuning.params import Parameterization
     from tuning.tuner import Tuner, TuneSettings
@@ -53,7 +54,7 @@ CHILD = textwrap.dedent(
     jax.block_until_ready(tuner.minibatch_gradient(theta, eps, valid))
     res["second_gradient_call_s"] = time.perf_counter() - t2
     if args["time"]:
-        fwd = jax.jit(ob.loss_fn(prob))
+        fwd = program_jit(ob.loss_fn(prob))
         jax.block_until_ready(fwd(theta, eps, valid))
         def best(f, k=3):
             ts = []
