@@ -103,15 +103,17 @@ def _version(dist: str) -> str:
 # kinematics in the step, the hoisting leaves XLA fusing MJX's quaternion chains into many
 # consumers, each recomputing them (fused instructions per step 11.9k -> 20.4k). Measured on a
 # 2-core machine, 1024 episodes x 200 steps, 2 CPU devices: the closed loop 276k -> 397-404k
-# env-steps/s (raw ``mjx.step`` 493k, unchanged); the tuning gradient unchanged (0.50 vs
-# 0.52 s at 64 x 300). Results move by float32 rounding (XLA fuses differently).
+# env-steps/s (raw ``mjx.step`` 493k, unchanged); the tuning gradient unchanged (0.491 vs
+# 0.497 s at 64 x 300, in one process). Results move by float32 rounding (XLA fuses
+# differently).
 COMPILER_OPTIONS: dict[str, str] = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
 
 
-def program_jit(fn: Callable, **kwargs) -> Callable:
+def program_jit(fn: Callable) -> Callable:
     """``jax.jit`` with :data:`COMPILER_OPTIONS`: how nsi_jax jits the programs it runs
-    (a :class:`CachedProgram` compiles its serialized copy with the same options)."""
-    return jax.jit(fn, compiler_options=COMPILER_OPTIONS, **kwargs)
+    (a :class:`CachedProgram` compiles its serialized copy with the same options and exports
+    ``fn`` itself, so no other jit argument would reach the copy: none is taken)."""
+    return jax.jit(fn, compiler_options=COMPILER_OPTIONS)
 
 
 def environment() -> dict[str, Any]:

@@ -25,7 +25,7 @@ same minibatch stream (step k draws ``fold_in(key(seed), k)`` through the episod
 * ``fd``: central differences on the flat vector (2 d forward evaluations per step, all on the
   step's minibatch, step ``--fd-step`` θ units) into the same Adam; incumbent: the iterate.
 
-The black-box methods evaluate ``jax.jit(tuning.objective.loss_fn(problem))`` (the forward
+The black-box methods evaluate ``program_jit(tuning.objective.loss_fn(problem))`` (the forward
 program, through the serialized-program cache like the tuner's gradient). Each method builds its
 own programs inside its timed region, so its wall time includes its compile (or cache load),
 which is also reported on its own. By default each program is first compiled once, untimed
