@@ -422,6 +422,7 @@ def _add_robot_file_commands(sub) -> None:
     s.add_argument("--strict", action="store_true", help="refuse if anything would change")
     s.add_argument("--clip", action="store_true", help="clamp out-of-range values (listed)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
+    _add_ros_name_args(s)
     s.set_defaults(func=_export)
     s = sub.add_parser(
         "import",
@@ -435,7 +436,33 @@ def _add_robot_file_commands(sub) -> None:
     s.add_argument("--robot", default="panda", help="robot the gains are for (panda)")
     s.add_argument("--controller-name", default=None, help="which <name> entry to read")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
+    _add_ros_name_args(s)
     s.set_defaults(func=_import)
+
+
+def _add_ros_name_args(s) -> None:
+    """--joint-names / --joint-prefix / --ee-frame: the robot's names on the ROS side."""
+    g = s.add_mutually_exclusive_group()
+    g.add_argument(
+        "--joint-names",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="the arm joints' ROS names, in the robot's joint order (default: robot.yaml "
+        "ros_joint_names, else the MJCF's)",
+    )
+    g.add_argument(
+        "--joint-prefix",
+        default=None,
+        metavar="PREFIX",
+        help="ROS joint names <PREFIX>joint1..n (e.g. fr3_)",
+    )
+    s.add_argument(
+        "--ee-frame",
+        default=None,
+        metavar="FRAME",
+        help="the end-effector frame's ROS name (default: robot.yaml ros_ee_frame)",
+    )
 
 
 def _add_distributed_args(parser) -> None:

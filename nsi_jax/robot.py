@@ -41,6 +41,8 @@ _METADATA_KEYS = {
     "torque_limits_Nm",
     "velocity_limits_rad_s",
     "gain_bounds",
+    "ros_joint_names",
+    "ros_ee_frame",
     "sources",
 }
 _GAIN_BOUND_KEYS = {
@@ -115,6 +117,32 @@ class Robot:
     def r(self) -> int:
         """Degree of redundancy ``n - 6``."""
         return self.n - TASK_DIM
+
+    @property
+    def ros_joint_names(self) -> tuple[str, ...] | None:
+        """The arm joints' names on the robot's ROS side (``robot.yaml`` ``ros_joint_names``,
+        in :attr:`joint_names` order), which robot-side controllers key per-joint gains by;
+        None where robot.yaml does not give them."""
+        names = self.metadata.get("ros_joint_names")
+        return tuple(names) if names else None
+
+    @property
+    def ros_ee_frame(self) -> str | None:
+        """The end-effector frame's name on the ROS side (``robot.yaml`` ``ros_ee_frame``: the
+        URDF frame at :attr:`ee_site`), or None."""
+        return self.metadata.get("ros_ee_frame") or None
+
+    def with_ros_names(
+        self, joint_names: tuple[str, ...] | None = None, ee_frame: str | None = None
+    ) -> Robot:
+        """The same robot with its ROS joint names and/or end-effector frame replaced."""
+        meta = dict(self.metadata)
+        if joint_names is not None:
+            meta["ros_joint_names"] = list(joint_names)
+        if ee_frame is not None:
+            meta["ros_ee_frame"] = ee_frame
+        _check_ros_names(meta, self.n, "ROS names")
+        return dataclasses.replace(self, metadata=meta)
 
     @property
     def dtype(self) -> jnp.dtype:
@@ -238,6 +266,21 @@ def _vector(meta: Mapping[str, Any], key: str, n: int, where: Path) -> np.ndarra
     return v
 
 
+def _check_ros_names(meta: Mapping[str, Any], n: int, where: Any) -> None:
+    """``ros_joint_names``: n distinct non-empty strings; ``ros_ee_frame``: a non-empty string."""
+    names = meta.get("ros_joint_names")
+    if names is not None:
+        ok = isinstance(names, list | tuple) and all(isinstance(x, str) and x for x in names)
+        if not ok or len(names) != n or len(set(names)) != n:
+            raise RobotModelError(
+                f"'{where}': ros_joint_names must list {n} distinct joint names (one per arm "
+                f"joint, in the order of `nsi-jax robot inspect`), got {names!r}"
+            )
+    frame = meta.get("ros_ee_frame")
+    if frame is not None and not (isinstance(frame, str) and frame):
+        raise RobotModelError(f"'{where}': ros_ee_frame must be a frame name, got {frame!r}")
+
+
 def _subtree_matrix(mj: mujoco.MjModel) -> np.ndarray:
     s = np.eye(mj.nbody)
     for c in range(mj.nbody - 1, 0, -1):  # children have larger ids than parents
@@ -318,6 +361,7 @@ def load_robot(
         vel_src = ("none",) * n  # MJCF has no velocity limits
     qlim = np.where(mj.jnt_limited[:, None].astype(bool), mj.jnt_range, np.array([-np.inf, np.inf]))
     bounds = {k: tuple(float(x) for x in v) for k, v in (meta.get("gain_bounds") or {}).items()}
+    _check_ros_names(meta, n, where)
     report = LoadReport(
         **plant.report_parts,
         q0_source=q0_source,

@@ -28,18 +28,30 @@ from nsi_jax.robot_formats.common import posture_matrices, task_inertia
 FAMILIES = rf.FAMILIES
 
 DOCUMENTED = {
-    "franka_ros2": {"translational_stiffness", "rotational_stiffness", "nullspace_stiffness"},
+    # the gains, and the names that make the file load on its own (robot.yaml's ROS names)
+    "franka_ros2": {
+        "translational_stiffness",
+        "rotational_stiffness",
+        "nullspace_stiffness",
+        "robot_type",
+        "arm_prefix",
+    },
     "crisp": {
         *(f"task.{k}_{b}_{a}" for k in ("k", "d") for b in ("pos", "rot") for a in "xyz"),
         "nullspace.stiffness",
         "nullspace.damping",
         "nullspace.projector_type",
+        "joints",
+        "end_effector_frame",
+        "use_local_jacobian",
     },
     "cartesian_impedance_controller": {
         *(f"stiffness.{b}.{a}" for b in ("translation", "rotation") for a in "xyz"),
         "stiffness.nullspace_stiffness",
         *(f"damping.{b}.{a}" for b in ("translation", "rotation") for a in "xyz"),
         "damping.nullspace_damping",
+        "joints",
+        "end_effector",
     },
 }
 
@@ -240,7 +252,8 @@ def test_unit_mass_to_factors_is_posture_free(panda):
 def test_cross_family_franka_to_crisp(tmp_path, capsys, panda):
     """franka_ros2 file -> import -> export crisp: the quaternion-error stiffness is halved
     (same small-angle stiffness) and Franka's derived rotational damping 2 sqrt(K_f) is kept
-    as absolute damping (then all six are written as absolute values)."""
+    as absolute damping; the translational damping 2 sqrt(K) is crisp's own derived value
+    (d = -1)."""
     fr = _franka_file(tmp_path, GOOD)
     back = tmp_path / "back.yaml"
     assert run(["import", str(fr), "--format", "franka_ros2", "-o", str(back)], capsys)[0] == 0
@@ -249,7 +262,7 @@ def test_cross_family_franka_to_crisp(tmp_path, capsys, panda):
     p = params_of(out)
     assert p["task.k_rot_x"] == 10.0 and p["task.k_pos_x"] == 200.0
     assert p["task.d_rot_x"] == common.f32(2 * np.sqrt(20.0))
-    assert p["task.d_pos_x"] == common.f32(2 * np.sqrt(200.0))  # all six written out
+    assert p["task.d_pos_x"] == -1.0  # crisp derives 2 sqrt(200): exact
     assert p["nullspace.projector_type"] == "kinematic"  # Franka's projector, which crisp has
 
 
@@ -336,10 +349,14 @@ def test_target_range_refused_then_clipped(tmp_path, capsys, panda):
     with pytest.raises(nsi_jax.ConfigError) as e:
         rf.write(out, rsg, wide, prior_changes=ch)
     msg = str(e.value)
-    assert "task.k_pos_x = 6000" in msg and "crisp limit 5000" in msg and "--clip" in msg
+    assert "task.k_pos_x = 6000" in msg and "variable_max_stiffness limit 5000" in msg
+    assert "--clip" in msg
     assert not out.exists()
     changes = rf.write(out, rsg, wide, clip=True, prior_changes=ch)
-    assert "clipped task.k_pos_x: 6000 -> 5000 (crisp range 0..5000)" in changes
+    assert (
+        "clipped task.k_pos_x: 6000 -> 5000 (crisp task.k_pos / variable_max_stiffness range "
+        "0..5000)" in changes
+    )
     assert params_of(out)["task.k_pos_x"] == 5000.0
     assert "clipped task.k_pos_x" in out.read_text()
 
@@ -350,8 +367,9 @@ def test_robot_bounds_refused_and_clipped_on_cli(tmp_path, capsys, panda):
     out = tmp_path / "fr.yaml"
     code, _, err = run(["export", str(src), "--format", "franka_ros2", "-o", str(out)], capsys)
     assert code == 2
-    # Franka's limit 300 = the panda's robot.yaml bound; the message names one of them
-    assert "rotational_stiffness = 400 is above the franka_ros2 limit 300" in err
+    # franka_ros2 declares no range: the limit 300 is the panda's robot.yaml bound, and the
+    # message says so
+    assert "rotational_stiffness = 400 is above the panda robot.yaml gain_bounds limit 300" in err
     assert not out.exists()
     argv = ["export", str(src), "--format", "franka_ros2", "-o", str(out), "--clip"]
     code, _, err = run(argv, capsys)
@@ -474,7 +492,7 @@ def test_bad_negative(tmp_path, capsys):
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(doc))
     err = _import_error(tmp_path, capsys, path, family="crisp")
-    assert "'nullspace.stiffness' must be >= 0" in err
+    assert "'nullspace.stiffness' = -1.0 is outside the bounds [0, 500]" in err
 
 
 def test_bad_non_spd(tmp_path, capsys, panda):
@@ -524,7 +542,7 @@ def test_bad_wrong_robot_for_file(tmp_path, capsys):
     path = tmp_path / "c.yaml"
     path.write_text(yaml.safe_dump(doc))
     err = _import_error(tmp_path, capsys, path, family="crisp")
-    assert "'fr3_joint1' is not a joint of robot 'panda'" in err
+    assert "'fr3_joint1' is not one of the joints" in err and "robot 'panda'" in err
 
 
 def test_read_without_robot(tmp_path):

@@ -32,7 +32,8 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError
-from .common import FAMILIES, RobotSideGains, check_keys, check_ranges, flatten, nest
+from .common import FAMILIES, RobotSideGains, check_ranges, flatten, nest
+from .declarations import as_declared, check_declared
 from .law import law_at_posture
 
 __all__ = [
@@ -70,13 +71,20 @@ def from_params(params: Mapping, family: str, robot, where: str = "parameters"):
     mod = format_module(family)
     if hasattr(mod, "check_params"):
         mod.check_params(params, robot, where)
-    check_keys(params, where, mod.known_keys(robot), mod.SECTIONS)
+    check_declared(params, family, _joint_names(mod, params, robot, where), where)
     gains, options = mod.from_params(dict(params), robot, where)
     try:
         gains.validate(robot.n)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
     return gains, options
+
+
+def _joint_names(mod: ModuleType, params: Mapping, robot, where: str) -> tuple[str, ...]:
+    """The names a file keys per-joint parameters by (crisp: its ``joints``)."""
+    if hasattr(mod, "file_joint_names"):
+        return mod.file_joint_names(dict(params), robot, where)
+    return tuple(robot.joint_names)
 
 
 def _same_gains(a, b) -> bool:
@@ -149,9 +157,20 @@ def convert(
 # files
 
 
+def _strip_namespace(data: Mapping) -> Mapping:
+    """A ROS 2 parameter file may nest its nodes under a namespace key (``/**:``, ``/ns:``):
+    one such key whose value holds the controllers is looked through."""
+    if len(data) == 1:
+        ((key, value),) = data.items()
+        if isinstance(key, str) and key.startswith("/") and isinstance(value, Mapping):
+            return value
+    return data
+
+
 def _select(data, where: str, controller_name: str | None) -> tuple[str, Mapping]:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping '<controller>: ros__parameters: ...'")
+    data = _strip_namespace(data)
     if controller_name is not None:
         if controller_name not in data:
             raise ConfigError(
@@ -192,6 +211,8 @@ class _Shape:
     joint_names: tuple[str, ...]
     dtype: Any = np.float32
     gain_bounds: Mapping = dataclasses.field(default_factory=dict)
+    ros_joint_names: tuple[str, ...] | None = None
+    ros_ee_frame: str | None = None
 
 
 def _shape_from_file(params: Mapping, family: str, where: str) -> _Shape:
@@ -199,7 +220,7 @@ def _shape_from_file(params: Mapping, family: str, where: str) -> _Shape:
         return _Shape("panda", 7, tuple(f"panda_joint{i}" for i in range(1, 8)))
     joints = params.get("joints")
     if isinstance(joints, list) and joints and all(isinstance(j, str) for j in joints):
-        return _Shape("robot", len(joints), tuple(joints))
+        return _Shape("robot", len(joints), tuple(joints), ros_joint_names=tuple(joints))
     raise ConfigError(
         f"{where}: the file does not list its 'joints'; pass the robot (read(..., robot) / "
         "--robot) so the null-space gains get one entry per joint"
@@ -319,6 +340,9 @@ def write(
     values = mod.range_values(params, robot)
     moved = check_ranges(values, mod.limits(robot), clip, rsg.family)
     params = mod.apply_range_values(params, values, robot)
+    joints = _joint_names(mod, params, robot, rsg.family)
+    params = as_declared(params, rsg.family, joints)
+    check_declared(params, rsg.family, joints, f"{rsg.family} file", writing=True)
     all_changes = [*prior_changes, *changes, *moved]
     if strict and all_changes:
         more = f" (and {len(all_changes) - 1} more)" if len(all_changes) > 1 else ""

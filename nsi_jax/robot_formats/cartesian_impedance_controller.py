@@ -17,6 +17,10 @@ kinematic null-space projector ``I − Jᵀ (Jᵀ)⁺`` with the damped pseudo-i
 ``verbosity``, ``joints``, ...) are passed through untouched. The factor range 0–1 means the
 controller cannot be over-damped: factors above 1 are out of range (refused, or clipped with
 ``--clip``).
+
+Arms: 7 joints only. The controller's null-space projector is built on a hard-coded 7 × 7
+identity (``src/cartesian_impedance_controller.cpp``, master b2a6137), so another joint count
+does not run; :func:`check_robot` refuses it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ConfigError
-from .common import Param, compare_line, f32, number, offdiag_line, scalar_of
+from .common import Param, compare_line, f32, narrow, number, offdiag_line, scalar_of
 
 FAMILY = "cartesian_impedance_controller"
 DEFAULT_CONTROLLER_NAME = "cartesian_impedance_controller"
@@ -64,7 +68,13 @@ PINV_DAMPING = 0.2
 
 
 def check_robot(robot) -> None:
-    """Any arm."""
+    """7-joint arms only (the controller's projector is a hard-coded 7 × 7 identity)."""
+    if robot.n != 7:
+        raise ConfigError(
+            f"--format {FAMILY}: this controller's null-space projector is a hard-coded 7 x 7 "
+            f"identity, so it runs 7-joint arms only, not robot {robot.name!r} (n={robot.n}); "
+            "choose --format crisp"
+        )
 
 
 def known_keys(robot) -> set[str]:
@@ -113,12 +123,32 @@ def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
             )
     params["stiffness.nullspace_stiffness"] = f32(kn)
     params["damping.nullspace_damping"] = f32(fn)
+    params.update(_complete(robot, notes))
     if law.projector != "kinematic":
         changes.append(
             f"null-space projector: {law.projector} -> kinematic (damped pseudo-inverse "
             f"lambda = {PINV_DAMPING}); the null-space torque differs"
         )
     return params, changes, notes
+
+
+def _complete(robot, notes: list[str]) -> dict:
+    """``joints`` and ``end_effector`` from the robot's ROS names, where robot.yaml has them."""
+    out: dict = {}
+    names = getattr(robot, "ros_joint_names", None)
+    frame = getattr(robot, "ros_ee_frame", None)
+    if names:
+        out["joints"] = list(names)
+    if frame:
+        out["end_effector"] = frame
+    missing = [k for k, v in (("joints", names), ("end_effector", frame)) if not v]
+    if missing:
+        notes.append(
+            f"{' and '.join(missing)} not written (robot.yaml has no ros_joint_names / "
+            "ros_ee_frame): merge this file with the robot's controller configuration, or pass "
+            "--joint-names / --ee-frame"
+        )
+    return out
 
 
 def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
@@ -171,20 +201,27 @@ def from_params(params: dict, robot, where: str):
     return gains, options
 
 
-def limits(robot) -> dict[str, tuple[float, float, str]]:
-    out = {p.key: (p.lo, p.hi, "cartesian_impedance_controller") for p in PARAMS}
-    b = robot.gain_bounds
-    for keys, bound in (
-        (STIFFNESS_KEYS[:3], "translational_stiffness_N_per_m"),
-        (STIFFNESS_KEYS[3:], "rotational_stiffness_Nm_per_rad"),
-        (("stiffness.nullspace_stiffness",), "nullspace_stiffness_Nm_per_rad"),
+def stiffness_limits(robot) -> dict[str, tuple[tuple[float, float], tuple[str, str]]]:
+    """Effective (low, high) of the tunable stiffnesses, with the source of each side."""
+    src = "cartesian_impedance_controller parameter"
+    return {
+        "translational": narrow((0.0, 2000.0), src, robot, "translational"),
+        "rotational": narrow((0.0, 300.0), src, robot, "rotational"),
+        "nullspace": narrow((0.0, 50.0), src, robot, "nullspace"),
+    }
+
+
+def limits(robot) -> dict[str, tuple]:
+    out: dict[str, tuple] = {p.key: (p.lo, p.hi, "cartesian_impedance_controller") for p in PARAMS}
+    eff = stiffness_limits(robot)
+    for keys, kind in (
+        (STIFFNESS_KEYS[:3], "translational"),
+        (STIFFNESS_KEYS[3:], "rotational"),
+        (("stiffness.nullspace_stiffness",), "nullspace"),
     ):
-        if bound in b:
-            rlo, rhi = b[bound]
-            for key in keys:
-                lo, hi = out[key][:2]
-                if rlo > lo or rhi < hi:
-                    out[key] = (max(lo, rlo), min(hi, rhi), f"{robot.name} robot.yaml gain_bounds")
+        (lo, hi), src = eff[kind]
+        for key in keys:
+            out[key] = (lo, hi, src)
     return out
 
 

@@ -59,6 +59,24 @@ def margin_lines(margins) -> list[str]:
     ]
 
 
+def with_ros_names(robot, args: argparse.Namespace):
+    """``robot`` with the ROS names of ``--joint-names`` / ``--joint-prefix`` / ``--ee-frame``."""
+    from ..errors import RobotModelError
+
+    names = getattr(args, "joint_names", None)
+    prefix = getattr(args, "joint_prefix", None)
+    frame = getattr(args, "ee_frame", None)
+    if prefix is not None:
+        names = [f"{prefix}joint{i}" for i in range(1, robot.n + 1)]
+    if names is None and frame is None:
+        return robot
+    try:
+        return robot.with_ros_names(tuple(names) if names else None, frame)
+    except RobotModelError as e:
+        flag = "--ee-frame" if names is None else "--joint-names"
+        raise ConfigError(f"{flag}: {e}") from None
+
+
 def run_export(args: argparse.Namespace, load_robot) -> int:
     """``nsi-jax export GAINS --format F -o FILE``; ``load_robot(name)`` is the CLI's cached
     loader (errors name --robot)."""
@@ -74,7 +92,7 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
     robot_name = args.robot or data.get("robot")
     if not isinstance(robot_name, str):
         raise ConfigError(f"{src}: robot: missing; the canonical file names its robot")
-    robot = load_robot(robot_name)
+    robot = with_ros_names(load_robot(robot_name), args)
     gains = gains_from_dict(data, robot, source=src)
     meta = data.get("meta") or {}
     side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else None
@@ -150,7 +168,7 @@ def run_import(args: argparse.Namespace, load_robot) -> int:
     src = Path(args.file).expanduser()
     out = _destination(args.output, args.force)
     format_module(args.format)
-    robot = load_robot(args.robot)
+    robot = with_ros_names(load_robot(args.robot), args)
     rsg = read(src, args.format, robot, controller_name=args.controller_name)
     meta = {
         "nsi_jax": nsi_jax.__version__,

@@ -146,13 +146,14 @@ def check_ranges(
     the limit otherwise. ``values`` is updated in place when clipping.
     """
     moved = []
-    for key, (lo, hi, source) in limits.items():
+    for key, (lo, hi, sources) in limits.items():
         if key not in values:
             continue
         v = values[key]
         if lo <= v <= hi:
             continue
         bound, side = (lo, "below") if v < lo else (hi, "above")
+        source = sources if isinstance(sources, str) else sources[0 if v < lo else 1]
         if not clip:
             raise ConfigError(
                 f"{fmt}: {key} = {v:.6g} is {side} the {source} limit {bound:g} "
@@ -161,6 +162,32 @@ def check_ranges(
         values[key] = f32(bound)
         moved.append(f"clipped {key}: {v:.6g} -> {bound:g} ({source} range {lo:g}..{hi:g})")
     return moved
+
+
+ROBOT_BOUND_KEYS = {
+    "translational": "translational_stiffness_N_per_m",
+    "rotational": "rotational_stiffness_Nm_per_rad",
+    "nullspace": "nullspace_stiffness_Nm_per_rad",
+}
+
+
+def narrow(
+    lohi: tuple[float, float], source: str, robot, kind: str
+) -> tuple[tuple[float, float], tuple[str, str]]:
+    """A controller's range of a stiffness ``kind`` ("translational", "rotational",
+    "nullspace") narrowed by the robot's ``gain_bounds``: ((low, high), (source of low,
+    source of high)), so that a message blames the limit that binds."""
+    lo, hi = lohi
+    src = [source, source]
+    bound = ROBOT_BOUND_KEYS[kind]
+    if bound in robot.gain_bounds:
+        rlo, rhi = robot.gain_bounds[bound]
+        mine = f"{robot.name} robot.yaml gain_bounds"
+        if rlo > lo:
+            lo, src[0] = rlo, mine
+        if rhi < hi:
+            hi, src[1] = rhi, mine
+    return (lo, hi), (src[0], src[1])
 
 
 # ---------------------------------------------------------------------------------------------

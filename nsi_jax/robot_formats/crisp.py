@@ -1,23 +1,26 @@
-"""crisp_controllers (ROS 2) Cartesian impedance controller.
+"""crisp_controllers (ROS 2) ``CartesianController``: what its file holds and what it runs.
 
-Keys (``<controller>: ros__parameters:``), from ``utiasDSL/crisp_controllers``
-``src/cartesian_controller.yaml`` (generate_parameter_library definition, 2025 main branch) and
-the null-space law in ``src/utils/nullspace_control.cpp``:
+Keys (``<controller>: ros__parameters:``) and their declarations: :mod:`.declarations`
+(``src/cartesian_controller.yaml`` at 0ea6f6d). What the controller does with them
+(``setStiffnessAndDamping()`` and ``update()`` of ``src/cartesian_controller.cpp``, same commit):
 
-* ``task.k_pos_{x,y,z}`` [N/m], ``task.k_rot_{x,y,z}`` [Nm/rad]: per-axis stiffness, range
-  0–5000, defaults 500 / 30.
-* ``task.d_pos_*``, ``task.d_rot_*``: absolute damping [N s/m | Nm s/rad], range −1–5000;
-  negative ⇒ ``2√K`` (default −1).
-* ``nullspace.stiffness`` (0–500, default 1), ``nullspace.damping`` (−1–500, default −1;
-  the code uses ``2√stiffness`` unless damping > 0), ``nullspace.weights.<joint>.value``
-  (0–500, default 1): τ₀ = −stiffness·w ∘ (q − q₀) − damping·w ∘ q̇.
-* ``nullspace.projector_type``: kinematic (default) | dynamic | none;
-  ``nullspace.regularization`` (pseudo-inverse regularization, 1e-6–1e-4);
-  ``nullspace.max_tau`` (default 5 Nm); ``max_delta_tau`` (default 0.5 Nm per step);
-  ``task.error_clip.{x,y,z,rx,ry,rz}`` (defaults 0.1 m, 0.5 rad; per axis).
+* ``task.k_pos_{x,y,z}`` [N/m], ``task.k_rot_{x,y,z}`` [Nm/rad]: per-axis stiffness, *clamped*
+  to [0, ``variable_max_stiffness.translational``] (default 900) and [0,
+  ``variable_max_stiffness.rotational``] (default 60, declared bounds [0, 100]) before use;
+* ``task.d_*``: damping [N s/m | Nm s/rad] if > 0, else ``2√k`` of the *unclamped* parameter
+  (0 and −1 both mean "derive");
+* null space: ``K_n = stiffness · w``, ``D_n = damping · w`` if damping > 0 else ``2√(K_n)``
+  per joint, with ``w_i = nullspace.weights.<joint>.value`` keyed by the names in ``joints``
+  (a weight under another name is ignored: the joint keeps weight 1);
+* ``joints`` and ``end_effector_frame`` have no default: the file carries them (nsi_jax writes
+  the robot's ``ros_joint_names`` / ``ros_ee_frame``) or is merged with a configuration that
+  does; ``use_local_jacobian: true`` puts the gains and the error in the end-effector frame,
+  which is the world-frame law only for isotropic translational and rotational blocks.
 
-The rotation error is the log map (axis-angle), as ours: no factor. Other documented top-level
-parameters (filters, topics, friction, ...) are passed through untouched.
+The rotation error is the log map (axis-angle), as ours: no factor. The other law options
+(projector, regularization, torque-rate clamp, error clip, null torque clip, output filter,
+Coriolis) are :data:`nsi_jax.families.OPTIONS`; every other declared parameter is passed
+through as read.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ConfigError
-from .common import Param, compare_line, f32, number, offdiag_line, scalar_of
+from .common import Param, compare_line, f32, narrow, number, offdiag_line
 
 FAMILY = "crisp"
 DEFAULT_CONTROLLER_NAME = "cartesian_impedance_controller"
@@ -40,6 +43,11 @@ PARAMS = (
 )
 STIFFNESS_KEYS = tuple(f"task.k_{b}_{a}" for b in ("pos", "rot") for a in AXES)
 DAMPING_KEYS = tuple(f"task.d_{b}_{a}" for b in ("pos", "rot") for a in AXES)
+MAX_KEYS = ("variable_max_stiffness.translational", "variable_max_stiffness.rotational")
+MAX_DEFAULT = (900.0, 60.0)
+"""The stiffness clamps' defaults [N/m, Nm/rad]; the rotational one is declared within [0, 100]."""
+MAX_HARD = (5000.0, 100.0)
+"""The largest clamps the declarations allow [N/m, Nm/rad]: the effective stiffness limits."""
 OPTION_KEYS = (
     "nullspace.projector_type",
     "nullspace.regularization",
@@ -88,21 +96,72 @@ def _weight_key(joint: str) -> str:
     return f"nullspace.weights.{joint}.value"
 
 
+def ros_joint_names(robot) -> tuple[str, ...]:
+    """The names the file keys joints by: robot.yaml's ``ros_joint_names``, else the MJCF's."""
+    return getattr(robot, "ros_joint_names", None) or tuple(robot.joint_names)
+
+
+def file_joint_names(params: dict, robot, where: str = "parameters") -> tuple[str, ...]:
+    """The file's ``joints`` (one per arm joint, in the robot's order), else
+    :func:`ros_joint_names`."""
+    joints = params.get("joints")
+    if joints is None:
+        return ros_joint_names(robot)
+    if (
+        not isinstance(joints, list)
+        or len(joints) != robot.n
+        or not all(isinstance(j, str) and j for j in joints)
+        or len(set(joints)) != len(joints)
+    ):
+        raise ConfigError(
+            f"{where}: 'joints' must list the {robot.n} arm joints' names (robot "
+            f"{robot.name!r}), got {joints!r}"
+        )
+    return tuple(joints)
+
+
 def check_params(params: dict, robot, where: str) -> None:
-    """Null-space weights must name the robot's joints (a wrong robot shows up here)."""
+    """Null-space weights must name the file's joints (a wrong robot shows up here)."""
+    names = file_joint_names(params, robot, where)
     prefix = "nullspace.weights."
     for key in params:
         if key.startswith(prefix):
             joint = key[len(prefix) :].rsplit(".value", 1)[0]
-            if key != _weight_key(joint) or joint not in robot.joint_names:
+            if key != _weight_key(joint) or joint not in names:
                 raise ConfigError(
-                    f"{where}: '{key}': {joint!r} is not a joint of robot {robot.name!r} "
-                    f"({', '.join(robot.joint_names)}); pass the robot these gains are for"
+                    f"{where}: '{key}': {joint!r} is not one of the joints ({', '.join(names)}) "
+                    f"of robot {robot.name!r}; crisp ignores a weight under another name. Set "
+                    "'joints' in the file or ros_joint_names in robot.yaml"
                 )
 
 
 def known_keys(robot) -> set[str]:
-    return {*GAIN_KEYS, *OPTION_KEYS, *(_weight_key(j) for j in robot.joint_names)}
+    return {
+        *GAIN_KEYS,
+        *OPTION_KEYS,
+        *MAX_KEYS,
+        *(_weight_key(j) for j in ros_joint_names(robot)),
+    }
+
+
+def _rel_err(new: np.ndarray, old: np.ndarray) -> float:
+    den = np.where(np.abs(old) > 0, np.abs(old), 1.0)
+    return float(np.max(np.abs(new - old) / den)) if old.size else 0.0
+
+
+def _null_damping(
+    kn: np.ndarray, dn: np.ndarray, s: float, w: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """crisp's ``nullspace.damping`` closest to ``dn`` (relative, worst joint) and the damping
+    it gives: −1 (derive ``2√(s w_i)``) or one value d > 0 (``d w_i``)."""
+    derived = 2.0 * np.sqrt(np.maximum(kn, 0.0))
+    best = (-1.0, derived, _rel_err(derived, dn))
+    pos = w > 0
+    if np.any(pos) and np.all(dn[pos] > 0):  # one damping per unit weight: geometric mean
+        d = float(np.exp(np.mean(np.log(dn[pos] / w[pos]))))
+        if _rel_err(d * w, dn) < best[2]:
+            best = (f32(d), d * w, _rel_err(d * w, dn))
+    return best[0], best[1]
 
 
 def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
@@ -115,44 +174,74 @@ def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
     k = np.diagonal(K)
     d = np.diagonal(D)
     params: dict = {}
-    derived = np.sqrt(np.maximum(k, 0.0)) * 2.0
-    use_derived = abs(np.max(np.abs(d - derived) / np.maximum(derived, 1e-300))) <= 1e-6
+    derived = 2.0 * np.sqrt(np.maximum(k, 0.0))
     for i, key in enumerate(STIFFNESS_KEYS):
         params[key] = f32(k[i])
-    for i, key in enumerate(DAMPING_KEYS):
-        params[key] = -1.0 if use_derived else f32(d[i])
-    if law.posture_dependent and not use_derived:
+    # crisp clamps each stiffness to variable_max_stiffness.* (default 900 / 60): raise the
+    # clamp to what the gains need (a stiffness above the clamp's declared maximum is out of
+    # range: refused, or clipped with --clip, by `limits`; apply_range_values follows it)
+    for i, (key, dflt) in enumerate(zip(MAX_KEYS, MAX_DEFAULT, strict=True)):
+        need = float(np.max(k[3 * i : 3 * i + 3]))
+        if need > dflt:
+            params[key] = f32(need)
+            notes.append(
+                f"{key} = {params[key]:g}: raised from its default {dflt:g} so that "
+                "crisp does not clamp the stiffness written here"
+            )
+    for i, key in enumerate(DAMPING_KEYS):  # −1: crisp derives 2√k, exactly what is wanted
+        same = abs(d[i] - derived[i]) <= 1e-6 * max(derived[i], 1e-300)
+        params[key] = -1.0 if same else f32(d[i])
+    if law.posture_dependent and any(params[key] != -1.0 for key in DAMPING_KEYS):
         notes.append("task damping written as absolute values at the conversion posture")
-    # null space: K_i = s w_i, D_i = d w_i (d <= 0: 2 sqrt(s) w_i)
+    # null space: K_i = s w_i; D_i = d w_i (d > 0) or 2 sqrt(s w_i)
     Kn, Dn = law.K_null, law.D_null
     changes += offdiag_line(Kn, "null-space stiffness")
     changes += offdiag_line(Dn, "null-space damping")
     kn, dn = np.diagonal(Kn), np.diagonal(Dn)
     s = float(np.max(kn))
     w = kn / s if s > 0 else np.ones_like(kn)
-    if np.all(w == 1.0) and rel_ok(dn, np.full_like(dn, 2 * np.sqrt(s))):
-        dval = -1.0
-        d_new = np.full_like(dn, 2 * np.sqrt(s))
-    else:
-        pos = w > 0
-        dval = 0.0
-        if np.any(pos) and np.any(dn[pos] > 0):  # one damping per unit weight: geometric mean
-            dval, _ = scalar_of(dn[pos] / w[pos], "null-space damping per unit weight", "Nm s/rad")
-        if dval <= 0:  # crisp reads damping <= 0 as "derive 2 sqrt(stiffness)"
-            dval = -1.0
-            d_new = 2 * np.sqrt(s) * w
-        else:
-            d_new = dval * w
-    changes += compare_line("null-space damping (crisp: damping x weight)", d_new, dn, "Nm s/rad")
+    dval, d_new = _null_damping(kn, dn, s, w)
+    changes += compare_line(
+        "null-space damping (crisp: damping x weight, or 2 sqrt(stiffness x weight))",
+        d_new,
+        dn,
+        "Nm s/rad",
+    )
     params["nullspace.stiffness"] = f32(s)
-    params["nullspace.damping"] = dval if dval < 0 else f32(dval)
+    params["nullspace.damping"] = dval
+    names = ros_joint_names(robot)
     if not np.all(w == 1.0):
-        for j, wi in zip(robot.joint_names, w, strict=True):
+        for j, wi in zip(names, w, strict=True):
             params[_weight_key(j)] = f32(wi)
     params["nullspace.projector_type"] = law.projector
     if law.source == "nsi_jax" and law.projector == "dynamic":
         notes.append("nullspace.projector_type = dynamic: as nsi_jax's projector")
+    params.update(_complete(robot, params, notes))
     return params, changes, notes
+
+
+def _complete(robot, params: dict, notes: list[str]) -> dict:
+    """The keys without a default that a loadable file needs, and the frame convention."""
+    out: dict = {"joints": list(ros_joint_names(robot)), "use_local_jacobian": False}
+    frame = getattr(robot, "ros_ee_frame", None)
+    if frame:
+        out["end_effector_frame"] = frame
+    if not getattr(robot, "ros_joint_names", None):
+        notes.append(
+            "joints: the MJCF's joint names (robot.yaml has no ros_joint_names); pass "
+            "--joint-names or --joint-prefix if the robot's ROS names differ"
+        )
+    if not frame:
+        notes.append(
+            "end_effector_frame not written (robot.yaml has no ros_ee_frame): merge this file "
+            "with the robot's crisp configuration, or pass --ee-frame"
+        )
+    return out
+
+
+def required_missing(params: dict) -> list[str]:
+    """Declared keys without a default that ``params`` lacks (the file needs merging)."""
+    return [k for k in ("joints", "end_effector_frame") if k not in params]
 
 
 def rel_ok(a, b) -> bool:
@@ -251,32 +340,53 @@ def _options(params: dict, where: str) -> dict:
     return options
 
 
+def _isotropic_blocks(k: np.ndarray, d: np.ndarray) -> bool:
+    return all(np.all(v[sl] == v[sl][0]) for v in (k, d) for sl in (slice(0, 3), slice(3, 6)))
+
+
 def from_params(params: dict, robot, where: str):
-    """(Gains in crisp's convention, options) from the flat parameters."""
+    """(Gains the controller runs, in crisp's convention; options) from the flat parameters:
+    stiffness after crisp's clamp, damping from the parameters as written (module docstring)."""
     from ..gains import Gains
 
-    k = np.array([number(params, key, where) for key in STIFFNESS_KEYS])
-    for key, v in zip(STIFFNESS_KEYS, k, strict=True):
+    k_param = np.array([number(params, key, where) for key in STIFFNESS_KEYS])
+    for key, v in zip(STIFFNESS_KEYS, k_param, strict=True):
         if v <= 0:
             raise ConfigError(f"{where}: '{key}' must be > 0 N/m | Nm/rad, got {v:g}")
+    k_max = np.repeat(
+        [
+            number(params, key, where, default=dflt)
+            for key, dflt in zip(MAX_KEYS, MAX_DEFAULT, strict=True)
+        ],
+        3,
+    )
+    k = np.minimum(k_param, k_max)  # setStiffnessAndDamping() clamps; damping uses k_param
     d = np.array([number(params, key, where, default=-1.0) for key in DAMPING_KEYS])
-    if np.all(d < 0):
+    D = np.where(d > 0, d, 2.0 * np.sqrt(k_param))
+    if params.get("use_local_jacobian", False) is True and not _isotropic_blocks(k, D):
+        raise ConfigError(
+            f"{where}: 'use_local_jacobian: true' with per-axis gains that differ: the gains then "
+            "act along the end-effector axes, which nsi_jax does not simulate; set it to false, "
+            "or give the three translational and the three rotational axes equal gains"
+        )
+    if np.all(d <= 0) and np.array_equal(k, k_param):
         D_task, task_mode = np.ones(6), "unit_mass"
-    else:  # mixed: derived axes written out as 2 sqrt(K)
-        D_task, task_mode = np.diag(np.where(d < 0, 2 * np.sqrt(k), d)), "absolute"
+    else:
+        D_task, task_mode = np.diag(D), "absolute"
     s = number(params, "nullspace.stiffness", where)
     if s < 0:
         raise ConfigError(f"{where}: 'nullspace.stiffness' must be >= 0 Nm/rad, got {s:g}")
     dn = number(params, "nullspace.damping", where, default=-1.0)
-    w = np.array([number(params, _weight_key(j), where, default=1.0) for j in robot.joint_names])
+    names = file_joint_names(params, robot, where)
+    w = np.array([number(params, _weight_key(j), where, default=1.0) for j in names])
     if np.any(w < 0):
-        bad = [j for j, x in zip(robot.joint_names, w, strict=True) if x < 0]
-        raise ConfigError(f"{where}: 'nullspace.weights.{bad[0]}.value' must be >= 0")
+        bad = [j for j, x in zip(names, w, strict=True) if x < 0]
+        raise ConfigError(f"{where}: '{_weight_key(bad[0])}' must be >= 0")
     K_null = np.diag(s * w)
-    if dn <= 0 and np.all(w == 1.0):
+    if dn <= 0:  # 2 sqrt(s w_i) per joint: unit-mass damping, ratio 1
         D_null, null_mode = np.ones(robot.n), "unit_mass"
     else:
-        D_null, null_mode = np.diag((dn if dn > 0 else 2 * np.sqrt(s)) * w), "absolute"
+        D_null, null_mode = np.diag(dn * w), "absolute"
     options = _options(params, where)
     import jax.numpy as jnp
 
@@ -291,30 +401,36 @@ def from_params(params: dict, robot, where: str):
     return gains, options
 
 
-def limits(robot) -> dict[str, tuple[float, float, str]]:
-    out = {p.key: (p.lo, p.hi, "crisp") for p in PARAMS}
-    for j in robot.joint_names:
+def stiffness_limits(robot) -> dict[str, tuple[tuple[float, float], tuple[str, str]]]:
+    """Effective (low, high) of the tunable stiffnesses and the source of each side:
+    ``translational`` [N/m], ``rotational`` [Nm/rad] (the clamp's declared maximum: 100),
+    ``nullspace`` [Nm/rad] (stiffness × weight), each narrowed by the robot's gain_bounds."""
+    ours = {
+        "translational": ((0.0, MAX_HARD[0]), "crisp task.k_pos / variable_max_stiffness"),
+        "rotational": ((0.0, MAX_HARD[1]), "crisp variable_max_stiffness.rotational maximum"),
+        "nullspace": ((0.0, 500.0), "crisp nullspace.stiffness"),
+    }
+    return {k: narrow(*lim, robot, k) for k, lim in ours.items()}
+
+
+def limits(robot) -> dict[str, tuple]:
+    out: dict[str, tuple] = {p.key: (p.lo, p.hi, "crisp") for p in PARAMS}
+    for j in ros_joint_names(robot):
         out[_weight_key(j)] = (*WEIGHT_RANGE, "crisp")
-    b = robot.gain_bounds
-    for keys, bound in (
-        (STIFFNESS_KEYS[:3], "translational_stiffness_N_per_m"),
-        (STIFFNESS_KEYS[3:], "rotational_stiffness_Nm_per_rad"),
-    ):
-        if bound in b:
-            for key in keys:
-                lo, hi = out[key][:2]
-                rlo, rhi = b[bound]
-                out[key] = (max(lo, rlo), min(hi, rhi), f"{robot.name} robot.yaml gain_bounds")
-    if "nullspace_stiffness_Nm_per_rad" in b:
-        rlo, rhi = b["nullspace_stiffness_Nm_per_rad"]
-        for j in robot.joint_names:  # the effective per-joint stiffness s * w_j
-            out[f"nullspace stiffness of {j}"] = (rlo, rhi, f"{robot.name} robot.yaml gain_bounds")
+    eff = stiffness_limits(robot)
+    for keys, kind in ((STIFFNESS_KEYS[:3], "translational"), (STIFFNESS_KEYS[3:], "rotational")):
+        (lo, hi), src = eff[kind]
+        for key in keys:
+            out[key] = (lo, hi, src)
+    (lo, hi), src = eff["nullspace"]
+    for j in ros_joint_names(robot):  # the effective per-joint stiffness s * w_j
+        out[f"nullspace stiffness of {j}"] = (lo, hi, src)
     return out
 
 
 def range_values(params: dict, robot) -> dict[str, float]:
     out = {k: params[k] for k in GAIN_KEYS if k in params}
-    for j in robot.joint_names:
+    for j in ros_joint_names(robot):
         if _weight_key(j) in params:
             out[_weight_key(j)] = params[_weight_key(j)]
         w = params.get(_weight_key(j), 1.0)
@@ -329,9 +445,12 @@ def apply_range_values(params: dict, values: dict[str, float], robot) -> dict:
         if k in out:
             out[k] = v
     s = out["nullspace.stiffness"]
-    for j in robot.joint_names:
+    for j in ros_joint_names(robot):
         eff = values.get(f"nullspace stiffness of {j}")
         w = out.get(_weight_key(j), 1.0)
         if eff is not None and s > 0 and eff != s * w:
             out[_weight_key(j)] = f32(eff / s)
+    for i, key in enumerate(MAX_KEYS):  # a clamp raised for a stiffness that was clipped
+        if key in out and out[key] > MAX_HARD[i]:
+            out[key] = f32(max(MAX_HARD[i], *(out[k] for k in STIFFNESS_KEYS[3 * i : 3 * i + 3])))
     return out

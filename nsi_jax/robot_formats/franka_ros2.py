@@ -1,42 +1,49 @@
 """franka_ros2 Cartesian impedance example controller (FR3 / Panda).
 
 Keys (``<controller>: ros__parameters:``): ``translational_stiffness`` [N/m],
-``rotational_stiffness`` [Nm/rad], ``nullspace_stiffness`` [Nm/rad], all scalars. Source of the
-key names and of the law: franka_ros ``franka_example_controllers/cfg/compliance_param.cfg``
-(dynamic_reconfigure: defaults 200 / 20 / 0, ranges 0–400, 0–100, 0–100) and
-``src/cartesian_impedance_example_controller.cpp`` (ROS 1 develop branch, 2023), which the
-franka_ros2 ``franka_example_controllers`` port follows; the stored franka_ros2 port
-(``cartesian_impedance_example_controller.cpp``, draft) declares no parameters of its own, so the
-ROS 1 names are the documented ones. ``arm_id`` is passed through.
+``rotational_stiffness`` [Nm/rad], ``nullspace_stiffness`` [Nm/rad], all scalars, declared with
+defaults 150 / 10 / 20 and no ranges (``auto_declare`` in ``on_init`` of
+``franka_example_controllers/src/fr3/cartesian_impedance_example_controller.cpp``; the
+parameter callback refuses a negative or non-finite value); ``robot_type``, ``arm_prefix`` and
+``arm_id`` (strings, which name the joints ``<arm_prefix>_<robot_type>_joint<i>``) are passed
+through. The stiffnesses are read in ``on_configure`` only.
 
-Law facts (same sources): damping derived ``2√K`` per axis (task) and ``2√K_ns`` (null space);
+Law facts (same source): damping derived ``2√K`` per axis (task) and ``2√K_ns`` (null space);
 rotation error = vector part of the error quaternion (≈ θ/2 · axis, so the exported
 rotational stiffness is 2× ours for the same small-angle stiffness); kinematic null-space
-projector ``I − Jᵀ (Jᵀ)⁺`` with a damped pseudo-inverse (λ = 0.2); torque-rate clamp 1 Nm per
-step; the robot adds gravity itself.
+projector ``I − Jᵀ (Jᵀ)⁺`` with a damped pseudo-inverse (λ = 0.2); Coriolis added, no
+torque-rate clamp; the robot adds gravity itself.
 
-Ranges checked on export: translational 10–3000 N/m and rotational 1–300 Nm/rad (Franka's
-built-in Cartesian impedance limits, shared/design/robot_side.md), null space 0–100 (the
-franka_ros range), each narrowed by the robot's ``gain_bounds``; both apply to the numbers in
-the file (so to the quaternion-error rotational stiffness, 2× ours).
+franka_ros (ROS 1): since 2018-11 the same quaternion-vector error, plus a 1 Nm per step
+torque-rate clamp; its ``compliance_param.cfg`` has defaults 200 / 10 / 0.5 and ranges 0–400,
+0–30, 0–100 (emulated with ``family_config("cartesian_impedance_controller", ...)``, see
+:mod:`nsi_jax.families`).
+
+Ranges checked on export: the controller has none, so the robot's ``gain_bounds`` apply (the
+built-in Panda's 10–3000 N/m and 1–300 Nm/rad are the commonly quoted Franka limits, for which
+no primary source was found; null space 0–100, the franka_ros range), to the numbers in the file
+(so to the quaternion-error rotational stiffness, 2× ours).
 """
 
 from __future__ import annotations
 
+import math
+import re
+
 import numpy as np
 
 from ..errors import ConfigError
-from .common import Param, compare_line, f32, number, offdiag_line, scalar_of
+from .common import Param, compare_line, f32, narrow, number, offdiag_line, scalar_of
 
 FAMILY = "franka_ros2"
 DEFAULT_CONTROLLER_NAME = "cartesian_impedance_example_controller"
 PARAMS = (
-    Param("translational_stiffness", "N/m", 10.0, 3000.0, 200.0),
-    Param("rotational_stiffness", "Nm/rad", 1.0, 300.0, 20.0),
-    Param("nullspace_stiffness", "Nm/rad", 0.0, 100.0, 0.0),
+    Param("translational_stiffness", "N/m", 0.0, math.inf, 150.0),
+    Param("rotational_stiffness", "Nm/rad", 0.0, math.inf, 10.0),
+    Param("nullspace_stiffness", "Nm/rad", 0.0, math.inf, 20.0),
 )
 GAIN_KEYS = tuple(p.key for p in PARAMS)
-PASSTHROUGH = ("arm_id",)
+PASSTHROUGH = ("arm_id", "arm_prefix", "robot_type")
 SECTIONS: set[str] = set()
 ROBOTS = ("panda", "fr3")
 PINV_DAMPING = 0.2
@@ -102,8 +109,35 @@ def from_law(law, robot) -> tuple[dict, list[str], list[str]]:
         "translational_stiffness": f32(kt),
         "rotational_stiffness": f32(kr),
         "nullspace_stiffness": f32(kn),
+        **joint_naming(robot, notes),
     }
     return params, changes, notes
+
+
+_JOINT_NAME = re.compile(r"^(?:(?P<prefix>.+)_)?(?P<type>[^_]+)_joint(?P<i>[0-9]+)$")
+
+
+def joint_naming(robot, notes: list[str]) -> dict:
+    """``robot_type`` and ``arm_prefix`` that make the controller's joint names
+    ``<arm_prefix>_<robot_type>_joint<i>`` the robot's ROS names (robot.yaml
+    ``ros_joint_names``); {} where robot.yaml has none."""
+    names = getattr(robot, "ros_joint_names", None)
+    if not names:
+        return {}
+    found = [_JOINT_NAME.match(n) for n in names]
+    keys = {(m["prefix"] or "", m["type"]) for m in found if m}
+    if (
+        len(keys) != 1
+        or not all(found)
+        or [int(m["i"]) for m in found] != list(range(1, len(names) + 1))
+    ):
+        raise ConfigError(
+            f"--format {FAMILY}: the controller names its joints "
+            f"<arm_prefix>_<robot_type>_joint1..7; the robot's ROS joint names {list(names)} "
+            "do not have that form"
+        )
+    ((prefix, rtype),) = keys
+    return {"robot_type": rtype, "arm_prefix": prefix}
 
 
 def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
@@ -140,21 +174,21 @@ def from_params(params: dict, robot, where: str):
     return gains, {}
 
 
-def limits(robot) -> dict[str, tuple[float, float, str]]:
-    """key -> (lo, hi, source) for export checks: this controller's ranges and the robot's."""
-    out = {p.key: (p.lo, p.hi, "franka_ros2") for p in PARAMS}
-    b = robot.gain_bounds
-    for key, bound in (
-        ("translational_stiffness", "translational_stiffness_N_per_m"),
-        ("rotational_stiffness", "rotational_stiffness_Nm_per_rad"),
-        ("nullspace_stiffness", "nullspace_stiffness_Nm_per_rad"),
-    ):
-        if bound in b:
-            lo, hi = out[key][:2]
-            rlo, rhi = b[bound]
-            if rlo > lo or rhi < hi:
-                out[key] = (max(lo, rlo), min(hi, rhi), f"{robot.name} robot.yaml gain_bounds")
-    return out
+def stiffness_limits(robot) -> dict[str, tuple[tuple[float, float], tuple[str, str]]]:
+    """Effective (low, high) of the tunable stiffnesses, with the source of each side (the
+    controller refuses only negative values; the robot's gain_bounds narrow them)."""
+    src = "franka_ros2 (>= 0)"
+    return {k: narrow((0.0, math.inf), src, robot, k) for k in ("translational", "rotational",
+                                                                  "nullspace")}  # fmt: skip
+
+
+def limits(robot) -> dict[str, tuple]:
+    """key -> (lo, hi, sources) for export checks: this controller's ranges and the robot's."""
+    eff = stiffness_limits(robot)
+    return {
+        f"{kind}_stiffness": (*eff[kind][0], eff[kind][1])
+        for kind in ("translational", "rotational", "nullspace")
+    }
 
 
 def range_values(params: dict, robot) -> dict[str, float]:
