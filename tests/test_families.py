@@ -621,7 +621,8 @@ def test_tune_family_names_match():
 @pytest.mark.parametrize(
     ("extra", "field"),
     [
-        (["--family", "franka"], "--family"),
+        (["--family", "franka"], "--for"),
+        (["--for", "franka"], "--for"),
         (["--family", "crisp", "--param", "full"], "--param"),
         (["--family", "crisp", "--family-options", "{foo: 1}"], "--family-options: foo"),
         (["--family-options", "{nullspace_projector: dynamic}"], "--family-options"),

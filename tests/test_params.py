@@ -426,3 +426,37 @@ def test_nsi_jax_never_imports_tuning():
         if re.search(r"^\s*(from|import)\s+tuning\b", p.read_text(), re.MULTILINE)
     ]
     assert offenders == []
+
+
+# ---- the limits the robot-side controller enforces; parameters left on a bound -------------
+
+
+def test_family_tunes_within_the_limits_the_controller_enforces(panda):
+    """crisp clamps rotation at variable_max_stiffness.rotational <= 100 Nm/rad; Mayr's
+    parameters stop at 2000 N/m and 50 Nm/rad in the null space; franka_ros2 declares no range
+    (the robot's gain_bounds apply)."""
+    crisp = Parameterization.for_robot(panda, family="crisp").bounds
+    assert crisp["rotational"] == (1.0, 100.0) and crisp["translational"] == (10.0, 3000.0)
+    mayr = Parameterization.for_robot(panda, family="cartesian_impedance_controller").bounds
+    assert mayr["translational"] == (10.0, 2000.0) and mayr["nullspace"][1] == 50.0
+    franka = Parameterization.for_robot(panda, family="franka_ros2").bounds
+    assert franka["rotational"] == (1.0, 300.0)
+    canonical = Parameterization.for_robot(panda).bounds
+    assert canonical["rotational"] == (1.0, 300.0)
+
+
+def test_at_bounds_lists_what_sits_on_a_bound(panda):
+    from tuning.params import at_bounds
+
+    param = Parameterization.for_robot(panda)
+    theta = param.init_theta(nsi_jax.Gains.default(panda))
+    assert at_bounds(param, theta) == []
+    low = {**theta, "task_stiffness": dict(theta["task_stiffness"])}
+    low["task_stiffness"]["rotational"] = jnp.asarray([-9.0, 0.0, 9.0], jnp.float32)
+    listed = at_bounds(param, low)
+    assert listed == [
+        "rotational stiffness x 1 Nm/rad (low bound)",
+        "rotational stiffness z 300 Nm/rad (high bound)",
+    ]
+    frozen = Parameterization.for_robot(panda, freeze=("task_stiffness",))
+    assert at_bounds(frozen, low) == []  # a frozen group was not tuned

@@ -50,10 +50,15 @@ def add_tune(sub) -> None:
     s.add_argument("--seed", type=int, default=0, help="minibatch seed (0; held-out: +1000003)")
     s.add_argument("--param", default="diagonal", help="diagonal | full")
     s.add_argument(
+        "--for",
         "--family",
+        dest="family",
         default=None,
-        help="tune within a robot-side controller's parameters, simulated with its law: "
-        "franka_ros2 | crisp | cartesian_impedance_controller (default: nsi_jax's own law)",
+        metavar="CONTROLLER",
+        help="tune for the robot-side controller your robot runs: within its parameters and "
+        "the limits it enforces, simulated with its law, so that `export --format "
+        "CONTROLLER` writes the gains unchanged: franka_ros2 | crisp | "
+        "cartesian_impedance_controller (default: nsi_jax's own law)",
     )
     s.add_argument(
         "--family-options",
@@ -94,9 +99,9 @@ def _check_args(args) -> None:
         raise ConfigError(f"--param: 'diagonal' or 'full', got {args.param!r}")
     family = getattr(args, "family", None)
     if family is not None and family not in FAMILIES:
-        raise ConfigError(f"--family: unknown {family!r}; choose one of {list(FAMILIES)}")
+        raise ConfigError(f"--for: unknown {family!r}; choose one of {list(FAMILIES)}")
     if family is not None and args.param != "diagonal":
-        raise ConfigError(f"--param: --family {family} holds diagonal gains; use --param diagonal")
+        raise ConfigError(f"--param: --for {family} holds diagonal gains; use --param diagonal")
     _family_options_arg(args)
     if args.mode not in ("reverse", "forward"):
         raise ConfigError(f"--mode: 'reverse' or 'forward', got {args.mode!r}")
@@ -136,7 +141,7 @@ def _family_options_arg(args) -> dict:
     if text is None:
         return {}
     if getattr(args, "family", None) is None:
-        raise ConfigError("--family-options: needs --family (the options are a family's)")
+        raise ConfigError("--family-options: needs --for (the options are a controller's)")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -177,7 +182,7 @@ def _tune(args: argparse.Namespace) -> int:
 
     from . import objective as obj
     from . import report
-    from .params import Parameterization
+    from .params import Parameterization, at_bounds
     from .tuner import CHECKPOINT, TuneInterrupted, Tuner, TuneSettings
 
     out = Path(args.out).expanduser()
@@ -301,6 +306,12 @@ def _tune(args: argparse.Namespace) -> int:
         after = report.summary(loss_after, res_after.metrics)
         print(report.table(before, after))
         tuned = tuner.gains(state.best_theta)
+        on_bounds = at_bounds(param, state.best_theta)
+        if on_bounds:
+            print(
+                "on a bound (the tune traded these away or wanted more than the bounds allow): "
+                + "; ".join(on_bounds)
+            )
         provenance = {
             "nsi_jax": nsi_jax.__version__,
             "tool": "nsi-jax tune",
@@ -314,6 +325,7 @@ def _tune(args: argparse.Namespace) -> int:
             "spec": spec.to_dict(),
             "objective": objective.to_dict(),
             "heldout": {"before": before, "after": after},
+            "at_bounds": on_bounds,
         }
         provenance = json.loads(json.dumps(_jsonable(provenance)))
         paths = []

@@ -223,6 +223,7 @@ class Parameterization:
         """
         b = {**DEFAULT_BOUNDS, **dict(robot.gain_bounds)}
         if family is not None:
+            b.update(_family_bounds(robot, family))
             task_damping = null_damping = "unit_mass"
             if family == "cartesian_impedance_controller":
                 damping_ratio = _capped(damping_ratio, 1.0)
@@ -576,6 +577,70 @@ def _ratios(theta: jax.Array, bounds: tuple[float, float], k: int, dtype) -> jax
     if theta.shape == (0,):
         return jnp.ones((k,), dtype)
     return jnp.broadcast_to(_bounded(theta, *bounds), (k,))
+
+
+def _family_bounds(robot: Robot, family: str) -> dict[str, tuple[float, float]]:
+    """The stiffness bounds a family's controller *runs* (its declared ranges and clamps, e.g.
+    crisp's rotational clamp maximum 100 Nm/rad, Mayr's 2000 N/m), within the robot's
+    gain_bounds; missing robot keys fall back to :data:`DEFAULT_BOUNDS` first."""
+    import dataclasses as dc
+
+    from nsi_jax.robot_formats import format_module
+
+    robot_b = {**DEFAULT_BOUNDS, **dict(robot.gain_bounds)}
+    eff = format_module(family).stiffness_limits(dc.replace(robot, gain_bounds=robot_b))
+    keys = {
+        "translational": "translational_stiffness_N_per_m",
+        "rotational": "rotational_stiffness_Nm_per_rad",
+        "nullspace": "nullspace_stiffness_Nm_per_rad",
+    }
+    return {keys[k]: eff[k][0] for k in keys}
+
+
+def at_bounds(param: Parameterization, theta: Theta, margin: float = 0.01) -> list[str]:
+    """The free tuned numbers that sit on a bound: within ``margin`` of the log range from
+    it (σ(θ) < margin or > 1 − margin), e.g. ``"rotational stiffness 1 Nm/rad (low bound)"``.
+
+    A tune that ends on a bound traded that quantity away (or wanted more than the bounds
+    allow): the summary and gains.yaml list these so the trade is visible.
+    """
+    b = param.bounds
+    what = {
+        ("task_stiffness", "translational"): ("translational stiffness", "translational", "N/m"),
+        ("task_stiffness", "rotational"): ("rotational stiffness", "rotational", "Nm/rad"),
+        ("task_stiffness", "eigenvalues"): ("task stiffness", None, ""),
+        ("null_stiffness", None): ("null-space stiffness", "nullspace", "Nm/rad"),
+        ("null_stiffness", "eigenvalues"): ("null-space stiffness", "nullspace", "Nm/rad"),
+        ("task_damping", None): ("task damping ratio", "damping_ratio", ""),
+        ("null_damping", None): ("null-space damping ratio", "null_damping_ratio", ""),
+    }
+    axes = {3: ("x", "y", "z"), 6: ("x", "y", "z", "rx", "ry", "rz")}
+    out: list[str] = []
+    for group in param.free_groups:
+        leaves = theta[group] if isinstance(theta[group], Mapping) else {None: theta[group]}
+        for name, leaf in leaves.items():
+            if (group, name) not in what:
+                continue  # rotations and couplings: not bounded quantities
+            label, key, unit = what[(group, name)]
+            if key is None:
+                continue
+            x = np.asarray(leaf, np.float64).reshape(-1)
+            if x.size == 0:
+                continue
+            sig = 1.0 / (1.0 + np.exp(-x))
+            lo, hi = b[key]
+            for i, sv in enumerate(sig):
+                if margin <= sv <= 1.0 - margin:
+                    continue
+                side, v = ("low", lo) if sv < margin else ("high", hi)
+                idx = axes.get(x.size, ())
+                tag = (
+                    f" {idx[i]}"
+                    if x.size > 1 and i < len(idx)
+                    else (f" {i + 1}" if x.size > 1 else "")
+                )
+                out.append(f"{label}{tag} {v:.4g}{(' ' + unit) if unit else ''} ({side} bound)")
+    return out
 
 
 def _capped(pair: tuple[float, float], high: float) -> tuple[float, float]:
