@@ -422,6 +422,11 @@ def _add_robot_file_commands(sub) -> None:
     s.add_argument("--strict", action="store_true", help="refuse if anything would change")
     s.add_argument("--clip", action="store_true", help="clamp out-of-range values (listed)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
+    s.add_argument(
+        "--no-simulate",
+        action="store_true",
+        help="do not re-simulate a lossy conversion on the tune's held-out set",
+    )
     _add_ros_name_args(s)
     s.set_defaults(func=_export)
     s = sub.add_parser(

@@ -264,3 +264,31 @@ def test_check_of_an_exported_franka_file_reproduces_the_family_figures(
     now, res2, losses = chk.evaluate(panda, own, chk.heldout_setup(src.provenance))
     rows = chk.compare(prov["heldout"]["after"], now, res2.metrics, losses)
     assert not all(r["ok"] for r in rows)
+
+
+def test_a_lossy_export_prints_what_the_conversion_costs(
+    panda, recorded_file, tmp_path, capsys, monkeypatch
+):
+    """Canonical gains of nsi_jax's law exported to franka_ros2: the export re-simulates the
+    converted gains under franka_ros2's law on the tune's held-out set and prints that loss
+    next to the tuned one; it is the loss `check` computes from the exported file (printed to
+    4 significant digits). --no-simulate skips it; an export that holds the gains exactly (the
+    same family) does not simulate."""
+    monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
+    from nsi_jax.gains_io import read_yaml
+
+    src = recorded_file
+    out = tmp_path / "franka.yaml"
+    assert main(["export", str(src), "--format", "franka_ros2", "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    line = next(ln for ln in err.splitlines() if "re-simulated with franka_ros2's law" in ln)
+    recorded = read_yaml(src)["meta"]["heldout"]["after"]["loss"]
+    assert f"vs tuned {recorded:.4g}" in line
+    s = chk.load_source(out, panda, "franka_ros2")
+    now, _, _ = chk.evaluate(panda, s, chk.heldout_setup(s.provenance))
+    assert f"loss {now['loss']:.4g} vs" in line
+    assert "re-simulated with franka_ros2's law" in out.read_text()  # and in the header
+    out2 = tmp_path / "franka2.yaml"
+    argv = ["export", str(src), "--format", "franka_ros2", "-o", str(out2), "--no-simulate"]
+    assert main(argv) == 0
+    assert "re-simulated" not in capsys.readouterr().err

@@ -395,3 +395,40 @@ def record_margins(src: CheckSource, robot: Robot, m: Mapping[str, Any]) -> None
     meta = dict(src.provenance)
     meta["margins"] = json.loads(json.dumps(_jsonable(dict(m))))
     save_gains(src.path, src.gains, robot, overwrite=True, meta=meta)
+
+
+# ---- what a lossy export costs ------------------------------------------------------------------
+
+
+def conversion_cost(meta: Mapping[str, Any], rsg, robot: Robot) -> list[str]:
+    """What converting tuned gains into a robot-side family costs, in simulation: the
+    converted gains (``rsg``, a :class:`nsi_jax.robot_formats.RobotSideGains`) re-simulated
+    under that family's law on the tune's held-out set (from the canonical file's ``meta``),
+    beside the tuned figures recorded there. Lines for the export's header and stderr; none
+    without a recorded held-out set (gains not from a tune)."""
+    recorded = (meta.get("heldout") or {}).get("after") if isinstance(meta, Mapping) else None
+    if not isinstance(recorded, Mapping) or "loss" not in recorded:
+        return []
+    src = CheckSource(
+        Path("."), rsg.family, rsg.gains, _family_law(rsg.family, rsg.options), rsg.family, meta
+    )
+    ho = heldout_setup(meta)
+    now, _, _ = evaluate(robot, src, ho)
+
+    def fig(d, k, unit, f="{:.3g}"):
+        v = d.get(k)
+        return "n/a" if v is None else f.format(v) + unit
+
+    return [
+        f"converted, re-simulated with {rsg.family}'s law on the tune's {ho.episodes} held-out "
+        f"episodes: loss {now['loss']:.4g} vs tuned {recorded['loss']:.4g} "
+        f"({now['loss'] / recorded['loss']:.2f}x)",
+        f"  position RMS {fig(now, 'rms_pos_mm', ' mm')} vs {fig(recorded, 'rms_pos_mm', ' mm')},"
+        f" peak {fig(now, 'peak_pos_mm', ' mm')} vs {fig(recorded, 'peak_pos_mm', ' mm')}; "
+        f"rotation peak {fig(now, 'peak_rot_deg', ' deg')} vs "
+        f"{fig(recorded, 'peak_rot_deg', ' deg')}; diverged {now['diverged']} vs "
+        f"{recorded.get('diverged', 'n/a')}",
+        f"  `nsi-jax tune --for {rsg.family}` tunes within what {rsg.family} holds (no "
+        "conversion); `nsi-jax check --format "
+        f"{rsg.family}` re-simulates this file",
+    ]

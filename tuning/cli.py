@@ -516,6 +516,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
     base.BENCHMARKS.setdefault("grad", "tuning.bench_grad")
     base.BENCHMARKS.setdefault("sweep", "tuning.sweep")
+    from nsi_jax.robot_formats import commands
+
+    if "tuning.check:conversion_cost" not in commands.ASSESSORS:
+        commands.ASSESSORS.append("tuning.check:conversion_cost")
     return base.main(argv, extend=_extend)
 
 

@@ -18,6 +18,11 @@ from pathlib import Path
 
 from ..errors import ConfigError
 
+ASSESSORS: list[str] = []
+"""``"module:function"`` names of ``f(meta, rsg, robot) -> list[str]`` that say what a lossy
+conversion costs (the ``tuning`` package registers its re-simulation here; ``nsi_jax`` alone
+does not simulate on export)."""
+
 PROVENANCE_KEY = "nsi_jax_provenance: "
 """Header line (after '# ') holding the canonical file's ``meta`` as JSON (tuning.check reads
 it back: spec, objective, settings, held-out metrics)."""
@@ -139,23 +144,43 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
     header += margin_lines(meta.get("margins"))
     if provenance:  # one JSON line (nsi-jax check re-simulates the tune's held-out set from it)
         header.append(PROVENANCE_KEY + json.dumps(provenance, sort_keys=True, default=str))
-    changes = write(
-        out,
-        rsg,
-        robot,
-        strict=args.strict,
-        clip=args.clip,
-        force=args.force,
-        header=header,
-        prior_changes=prior,
-    )
+    options = {"strict": args.strict, "clip": args.clip, "prior_changes": prior}
+    cost: list[str] = []
+    converted = not (side and side.get("family") == args.format) and src_family != args.format
+    if converted and ASSESSORS and not getattr(args, "no_simulate", False):
+        cost = _conversion_cost(meta, rsg, robot, options)
+    for line in cost:
+        print(f"nsi-jax: {line}", file=sys.stderr)
+    changes = write(out, rsg, robot, force=args.force, header=[*header, *cost], **options)
     for c in changes:
         print(f"nsi-jax: warning: {c}", file=sys.stderr)
+    for n in notes:
+        if "merge" in n:  # the file does not load on its own: say so where it is seen
+            print(f"nsi-jax: note: {n}", file=sys.stderr)
     print(
         f"wrote {out} ({args.format}, controller {rsg.controller_name}); "
         f"{len(changes)} change(s) listed in its header"
     )
     return 0
+
+
+def _conversion_cost(meta: Mapping, rsg, robot, options: dict) -> list[str]:
+    """The registered assessors' lines for the gains as they will be written (a dry run of
+    :func:`write` into a temporary folder, read back, so clipping is included)."""
+    import importlib
+    import tempfile
+
+    from . import read, write
+
+    with tempfile.TemporaryDirectory() as tmp:
+        probe = Path(tmp) / "probe.yaml"
+        write(probe, rsg, robot, **options)
+        written = read(probe, rsg.family, robot, controller_name=rsg.controller_name)
+    lines: list[str] = []
+    for name in ASSESSORS:
+        module, fn = name.split(":")
+        lines += getattr(importlib.import_module(module), fn)(meta, written, robot)
+    return lines
 
 
 def run_import(args: argparse.Namespace, load_robot) -> int:
