@@ -86,7 +86,7 @@ def test_bounds_from_robot_yaml_and_defaults(panda):
     assert p.bounds["translational"] == (10.0, 3000.0)
     assert p.bounds["rotational"] == (1.0, 300.0)
     assert p.bounds["nullspace"] == pytest.approx((0.1, 100.0))  # 0–100 in robot.yaml
-    assert p.bounds["damping_ratio"] == (0.3, 2.0)
+    assert p.bounds["damping_ratio"] == (0.5, 2.0)
     bare = dataclasses.replace(panda, gain_bounds={})
     assert Parameterization.for_robot(bare).bounds == p.bounds
     kuka = dataclasses.replace(panda, gain_bounds={"translational_stiffness_N_per_m": (0, 5000)})

@@ -66,11 +66,17 @@ DEFAULT_SPEC = EpisodeSpec(
 @dataclasses.dataclass(frozen=True)
 class ObjectiveSpec:
     """Weights and scales of the per-episode loss (module docstring); YAML section
-    ``objective``. Scales are the error that costs as much as the weight: 1 mm, 1 deg, 0.05 rad
-    of posture drift, a torque rate of 1 torque limit per second."""
+    ``objective``. Scales are the error that costs as much as the weight: 1 mm, 0.01 rad of
+    rotation, 0.05 rad of posture drift, a torque rate of 1 torque limit per second.
+
+    The rotation scale makes a rotation cost what it moves a tool point: 0.01 rad (0.57°) at a
+    10 cm lever (a gripper's fingertips from the flange) is 1 mm, the position scale. With 1°
+    instead, a degree weighed like a millimetre, i.e. like a point 5.7 cm from the flange, and
+    tunes traded orientation for effort (robot-side rotational stiffness ending on its floor).
+    """
 
     position_scale_m: float = 1e-3
-    rotation_scale_rad: float = float(np.deg2rad(1.0))
+    rotation_scale_rad: float = 0.01
     null_scale_rad: float = 0.05
     effort_scale_per_s: float = 1.0
     w_position: float = 1.0

@@ -16,7 +16,7 @@ null-space range). A lower bound of 0 (allowed robot-side: "stiffness off") is r
 ``floor_fraction · high`` (default 1e-3: 5 N/m for the iiwa's 0–5000 N/m, 0.1 Nm/rad for a 0–100
 null space), because a log map cannot reach 0 and K_task must stay positive definite. Damping
 ratios ξ (modes "inertia" and "unit_mass" of ``Gains``) lie in ``damping_ratio`` /
-``null_damping_ratio``, default (0.3, 2.0): robot.yaml has no damping bound keys.
+``null_damping_ratio``, default (0.5, 2.0): robot.yaml has no damping bound keys.
 
 Parameterizations (``kind``):
 
@@ -91,8 +91,10 @@ DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
 }
 """Used for a ``gain_bounds`` key that the robot does not give (Franka's limits)."""
 
-DEFAULT_DAMPING_RATIO = (0.3, 2.0)
-"""Default range of the damping ratios ξ (task and null space)."""
+DEFAULT_DAMPING_RATIO = (0.5, 2.0)
+"""Default range of the damping ratios ξ (task and null space): from half of critical
+damping (an overshoot of 16 % on a step, the least a practitioner puts on a real arm) to twice
+critical."""
 
 MAX_SKEW_NORM = 10.0
 """R: soft bound ‖S‖_F < R on the skew generator of the eigenvector rotations ``Q = exp(S)``.
