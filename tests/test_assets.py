@@ -40,6 +40,8 @@ SCHEMA_KEYS = {
     "torque_limits_Nm",
     "velocity_limits_rad_s",
     "gain_bounds",
+    "ros_joint_names",
+    "ros_ee_frame",
     "sources",
 }
 GAIN_KEYS = {

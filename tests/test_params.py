@@ -136,7 +136,7 @@ def test_every_theta_gives_spd_gains_in_bounds(specs, kind, dtype, x64):
     if kind == "diagonal":
         np.testing.assert_allclose(np.diag(g0.K_task), [hi_t] * 3 + [hi_r] * 3, rtol=tol)
     g1 = jax.tree_util.tree_map(lambda x: np.asarray(x[1]), g)
-    np.testing.assert_allclose(g1.D_null, 0.3, rtol=tol)
+    np.testing.assert_allclose(g1.D_null, b["null_damping_ratio"][0], rtol=tol)
 
 
 def test_full_coupling_is_a_contraction(specs, x64):
