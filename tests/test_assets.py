@@ -40,10 +40,9 @@ SCHEMA_KEYS = {
     "torque_limits_Nm",
     "velocity_limits_rad_s",
     "gain_bounds",
-    "ros_joint_names",
-    "ros_ee_frame",
     "sources",
 }
+OPTIONAL_KEYS = {"ros_joint_names", "ros_ee_frame"}  # the built-in robots give both
 GAIN_KEYS = {
     "translational_stiffness_N_per_m",
     "rotational_stiffness_Nm_per_rad",
@@ -89,7 +88,9 @@ def test_expected_robots_present():
 def test_metadata_schema(yaml_path):
     meta = yaml.safe_load(yaml_path.read_text())
     assert isinstance(meta, dict)
-    assert set(meta) == SCHEMA_KEYS, f"keys differ: {set(meta) ^ SCHEMA_KEYS}"
+    assert SCHEMA_KEYS <= set(meta) <= SCHEMA_KEYS | OPTIONAL_KEYS, f"keys: {set(meta)}"
+    if yaml_path.parent.parent == REPO / "assets":
+        assert OPTIONAL_KEYS <= set(meta)  # built-in: robot-side files key joints by these
     assert meta["name"] == yaml_path.parent.name
     assert isinstance(meta["description"], str) and meta["description"].strip()
     assert (yaml_path.parent / meta["model"]).is_file()
