@@ -10,10 +10,11 @@ the packages' public sources (equations only; no code carried over):
 ``franka_example_controllers/src/cartesian_impedance_example_controller.cpp`` and its
 ``pseudo_inversion.hpp``, as stored at commits 14a8aeb / 20945ce; the orientation error is
 libfranka's ``examples/cartesian_impedance_control.cpp`` one). franka_ros (ROS 1,
-``cartesian_impedance_example_controller.cpp`` at 8d16d34) has the same law except its
-orientation error, the axis-angle of ``q q_d⁻¹`` (= log(R R_dᵀ)), and a 1 Nm per-step clamp:
-emulate it with ``family_config("cartesian_impedance_controller", {"max_delta_tau_Nm": 1.0})``
-plus ``coriolis_compensation=True`` on the result (same λ = 0.2 projector, same 2√K damping).
+``cartesian_impedance_example_controller.cpp``) has, since 2018-11, the same law (the same
+quaternion-vector orientation error, λ = 0.2 projector, 2√K damping, Coriolis) plus a 1 Nm
+per-step torque-rate clamp: emulate it with ``family_config("franka_ros2",
+{"max_delta_tau_Nm": 1.0})``. Its ``compliance_param.cfg`` defaults are 200 N/m, 10 Nm/rad and
+0.5 Nm/rad (ranges 0–400, 0–30, 0–100).
 
 * ``e = (p − p_d, −R · vec(q⁻¹ q_d))`` after flipping q to the hemisphere of q_d: the vector
   part of the error quaternion of ``R R_dᵀ`` (``rotation_error="quaternion"``);
@@ -142,9 +143,9 @@ _FIXED: dict[str, dict[str, Any]] = {
 
 # Shipped default gains: (translational [N/m], rotational [Nm/rad or Nm per unit quaternion],
 # null space [Nm/rad]), all critically damped on unit mass (factor 1 on 2√K).
-# franka_ros2 / libfranka example: design/robot_side.md table; crisp: cartesian_controller.yaml
-# (k_pos 500, k_rot 30, nullspace.stiffness 1, d = −1 ⇒ 2√K); Mayr: the ROS 2 parameter file
-# (200, 20, nullspace_stiffness 10, damping factors 1).
+# The controllers' declared defaults (nsi_jax.robot_formats.declarations, with sources):
+# franka_ros2 150 / 10 / 20; crisp k_pos 500, k_rot 30, nullspace.stiffness 1 (d = −1 ⇒ 2√K);
+# Mayr 200 / 20 / nullspace_stiffness 10, damping factors 1.
 DEFAULT_GAINS: dict[str, tuple[float, float, float]] = {
     "franka_ros2": (150.0, 10.0, 20.0),
     "crisp": (500.0, 30.0, 1.0),
