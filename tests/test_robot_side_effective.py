@@ -373,3 +373,24 @@ def test_every_key_an_export_writes_is_declared(tmp_path, panda, family):
     rf.write(out, rsg, panda, prior_changes=ch)
     decl = declarations.declarations(family, crisp.ros_joint_names(panda))
     assert set(params_of(out)) <= set(decl)
+
+
+def test_edited_gains_of_an_fr3_file_export_under_the_robots_names(tmp_path, capsys, panda):
+    """An FR3 crisp file imported for the Panda, its gains then edited: the export writes the
+    weights once, under the joints it writes (not the file's old keys beside new ones)."""
+    w = [2.0, 2.0, 1.0, 1.0, 1.0, 0.5, 0.5]
+    params = {f"task.k_{b}_{a}": 30.0 for b in ("pos", "rot") for a in "xyz"}
+    params |= {"joints": FR3, "nullspace.stiffness": 4.0}
+    params |= {f"nullspace.weights.{j}.value": wi for j, wi in zip(FR3, w, strict=True)}
+    canon = tmp_path / "g.yaml"
+    src = write_file(tmp_path, params)
+    assert run(["import", str(src), "--format", "crisp", "-o", str(canon)], capsys)[0] == 0
+    data = yaml.safe_load(canon.read_text())
+    data["task"]["stiffness"]["translational_N_per_m"][0] = 45.0  # the user edits one gain
+    canon.write_text(yaml.safe_dump(data, sort_keys=False))
+    out = tmp_path / "exported.yaml"
+    code, _, err = run(["export", str(canon), "--format", "crisp", "-o", str(out)], capsys)
+    assert code == 0, err
+    p = params_of(out)
+    weights = sorted(k for k in p if k.startswith("nullspace.weights."))
+    assert weights == sorted(f"nullspace.weights.{j}.value" for j in p["joints"])

@@ -33,7 +33,7 @@ import yaml
 
 from ..errors import ConfigError
 from .common import FAMILIES, RobotSideGains, check_ranges, flatten, nest
-from .declarations import as_declared, check_declared
+from .declarations import as_declared, check_declared, per_joint_pattern
 from .law import law_at_posture
 
 __all__ = [
@@ -116,7 +116,12 @@ def to_params(rsg: RobotSideGains, robot) -> tuple[dict, list[str], list[str]]:
     params, changes, notes = mod.from_law(law, robot)
     opts, ch = _options_params(mod, rsg.options)
     gain_like = set(mod.known_keys(robot))
-    kept = {k: v for k, v in base.items() if k not in gain_like}
+    per_joint = per_joint_pattern(rsg.family)  # written anew for the robot's joints
+    kept = {
+        k: v
+        for k, v in base.items()
+        if k not in gain_like and not (per_joint and per_joint.match(k))
+    }
     return {**kept, **params, **opts}, changes + ch, notes
 
 
