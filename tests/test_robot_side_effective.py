@@ -393,4 +393,5 @@ def test_edited_gains_of_an_fr3_file_export_under_the_robots_names(tmp_path, cap
     assert code == 0, err
     p = params_of(out)
     weights = sorted(k for k in p if k.startswith("nullspace.weights."))
-    assert weights == sorted(f"nullspace.weights.{j}.value" for j in p["joints"])
+    assert p["joints"] == FR3  # the imported file's names, not robot.yaml's panda_joint*
+    assert weights == sorted(f"nullspace.weights.{j}.value" for j in FR3)

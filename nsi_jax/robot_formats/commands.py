@@ -82,6 +82,24 @@ def with_ros_names(robot, args: argparse.Namespace):
         raise ConfigError(f"{flag}: {e}") from None
 
 
+def _names_of_imported(robot, side: Mapping | None):
+    """``robot`` with the joint names of the file the canonical gains were imported from (its
+    ``joints``), so that a re-export keys joints as that file did."""
+    joints = ((side or {}).get("params") or {}).get("joints")
+    if (
+        isinstance(joints, list)
+        and len(joints) == robot.n
+        and all(isinstance(j, str) for j in joints)
+    ):
+        from ..errors import RobotModelError
+
+        try:
+            return robot.with_ros_names(tuple(joints))
+        except RobotModelError:  # not n distinct names: keep robot.yaml's
+            return robot
+    return robot
+
+
 def run_export(args: argparse.Namespace, load_robot) -> int:
     """``nsi-jax export GAINS --format F -o FILE``; ``load_robot(name)`` is the CLI's cached
     loader (errors name --robot)."""
@@ -97,10 +115,11 @@ def run_export(args: argparse.Namespace, load_robot) -> int:
     robot_name = args.robot or data.get("robot")
     if not isinstance(robot_name, str):
         raise ConfigError(f"{src}: robot: missing; the canonical file names its robot")
-    robot = with_ros_names(load_robot(robot_name), args)
+    robot = load_robot(robot_name)
     gains = gains_from_dict(data, robot, source=src)
     meta = data.get("meta") or {}
     side = meta.get("robot_side") if isinstance(meta.get("robot_side"), Mapping) else None
+    robot = with_ros_names(_names_of_imported(robot, side), args)
     src_family, src_options = canonical_family(meta)
     if side and side.get("family") == args.format:
         from . import RobotSideGains
