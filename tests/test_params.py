@@ -84,7 +84,8 @@ def test_bounds_from_robot_yaml_and_defaults(panda):
     bound is floored at 1e-3 · high."""
     p = Parameterization.for_robot(panda)
     assert p.bounds["translational"] == (10.0, 3000.0)
-    assert p.bounds["rotational"] == (1.0, 300.0)
+    assert p.bounds["rotational"] == (4.0, 300.0)  # the tuning floor (MIN_ROTATIONAL_...)
+    assert Parameterization.for_robot(panda, min_rotational=0.0).bounds["rotational"] == (1, 300)
     assert p.bounds["nullspace"] == pytest.approx((0.1, 100.0))  # 0–100 in robot.yaml
     assert p.bounds["damping_ratio"] == (0.5, 2.0)
     bare = dataclasses.replace(panda, gain_bounds={})
@@ -436,13 +437,13 @@ def test_family_tunes_within_the_limits_the_controller_enforces(panda):
     parameters stop at 2000 N/m and 50 Nm/rad in the null space; franka_ros2 declares no range
     (the robot's gain_bounds apply)."""
     crisp = Parameterization.for_robot(panda, family="crisp").bounds
-    assert crisp["rotational"] == (1.0, 100.0) and crisp["translational"] == (10.0, 3000.0)
+    assert crisp["rotational"] == (4.0, 100.0) and crisp["translational"] == (10.0, 3000.0)
     mayr = Parameterization.for_robot(panda, family="cartesian_impedance_controller").bounds
     assert mayr["translational"] == (10.0, 2000.0) and mayr["nullspace"][1] == 50.0
     franka = Parameterization.for_robot(panda, family="franka_ros2").bounds
-    assert franka["rotational"] == (1.0, 300.0)
+    assert franka["rotational"] == (8.0, 300.0)  # the floor 4 Nm/rad in quaternion units
     canonical = Parameterization.for_robot(panda).bounds
-    assert canonical["rotational"] == (1.0, 300.0)
+    assert canonical["rotational"] == (4.0, 300.0)
 
 
 def test_at_bounds_lists_what_sits_on_a_bound(panda):
@@ -455,7 +456,7 @@ def test_at_bounds_lists_what_sits_on_a_bound(panda):
     low["task_stiffness"]["rotational"] = jnp.asarray([-9.0, 0.0, 9.0], jnp.float32)
     listed = at_bounds(param, low)
     assert listed == [
-        "rotational stiffness x 1 Nm/rad (low bound)",
+        "rotational stiffness x 4 Nm/rad (low bound)",
         "rotational stiffness z 300 Nm/rad (high bound)",
     ]
     frozen = Parameterization.for_robot(panda, freeze=("task_stiffness",))

@@ -91,6 +91,15 @@ DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
 }
 """Used for a ``gain_bounds`` key that the robot does not give (Franka's limits)."""
 
+MIN_ROTATIONAL_STIFFNESS_NM_PER_RAD = 4.0
+"""Floor of the tuned rotational stiffness [Nm/rad, on the axis-angle error] where the robot's
+bound is lower: a 1 kg tool whose centre of mass sits 10 cm off the flange axis (~1 Nm) tilts
+the hand by at most 0.25 rad (14°) at 4 Nm/rad, where 1 Nm/rad would let it droop by about a
+radian; every shipped default lies above it (franka_ros2's 10 in its quaternion units is 5).
+The 1 s hold episodes excite rotation little, so without a floor a tune can lower it to the
+bound at almost no cost in the loss. ``for_robot(min_rotational=...)`` changes it (0: the
+robot's bound); exports are not held to it."""
+
 DEFAULT_DAMPING_RATIO = (0.5, 2.0)
 """Default range of the damping ratios ξ (task and null space): from half of critical
 damping (an overshoot of 16 % on a step, the least a practitioner puts on a real arm) to twice
@@ -216,16 +225,24 @@ class Parameterization:
         max_coupling: float = 0.5,
         floor_fraction: float = 1e-3,
         family: str | None = None,
+        min_rotational: float = MIN_ROTATIONAL_STIFFNESS_NM_PER_RAD,
     ) -> Parameterization:
         """The parameterization of ``robot``'s gains within ``robot.gain_bounds``.
 
         Missing bound keys use :data:`DEFAULT_BOUNDS`. Raises ConfigError naming the field.
         With ``family``, the damping modes are "unit_mass" (the family's factors on 2√K) and,
-        for cartesian_impedance_controller, the ratio bounds are capped at 1.
+        for cartesian_impedance_controller, the ratio bounds are capped at 1. The rotational
+        stiffness is tuned from ``min_rotational`` [Nm/rad on the axis-angle error; in
+        franka_ros2's quaternion convention twice that] where the bound is lower.
         """
         b = {**DEFAULT_BOUNDS, **dict(robot.gain_bounds)}
         if family is not None:
             b.update(_family_bounds(robot, family))
+        lo, hi = b["rotational_stiffness_Nm_per_rad"]
+        floor = min_rotational * (2.0 if family == "franka_ros2" else 1.0)
+        if 0 <= lo < floor:  # (invalid bounds are refused below, as given)
+            b["rotational_stiffness_Nm_per_rad"] = (min(floor, hi), hi)
+        if family is not None:
             task_damping = null_damping = "unit_mass"
             if family == "cartesian_impedance_controller":
                 damping_ratio = _capped(damping_ratio, 1.0)
@@ -587,8 +604,10 @@ def _family_bounds(robot: Robot, family: str) -> dict[str, tuple[float, float]]:
     gain_bounds; missing robot keys fall back to :data:`DEFAULT_BOUNDS` first."""
     import dataclasses as dc
 
-    from nsi_jax.robot_formats import format_module
+    from nsi_jax.robot_formats import FAMILIES, format_module
 
+    if family not in FAMILIES:
+        return {}  # refused by name in Parameterization's own checks
     robot_b = {**DEFAULT_BOUNDS, **dict(robot.gain_bounds)}
     eff = format_module(family).stiffness_limits(dc.replace(robot, gain_bounds=robot_b))
     keys = {
