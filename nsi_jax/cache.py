@@ -10,12 +10,19 @@ The CLI calls :func:`enable` itself (``--no-cache`` turns it off); from Python, 
 ``nsi_jax.cache.enable()`` once to get the same warm starts (best before the first compile; a
 later call still takes effect for what compiles after it).
 Deleting the folder is always safe.
+
+Both parts decide what runs in this process (``xla/`` holds native code), so only their user
+should be able to write them: new folders are made with mode 0700, and :func:`enable` warns
+(:class:`CacheFolderWarning`) when a folder is writable by its group or others or owned by
+another user.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import sys
+import warnings
 from pathlib import Path
 
 CACHE_ENV = "NSI_JAX_CACHE_DIR"
@@ -25,6 +32,10 @@ CACHE_ENV = "NSI_JAX_CACHE_DIR"
 MIN_COMPILE_TIME_S = 0.1
 
 _state: dict[str, Path | None] = {"root": None}
+
+
+class CacheFolderWarning(UserWarning):
+    """A cache folder that someone other than its user can write (or that another user owns)."""
 
 
 def default_cache_dir() -> Path:
@@ -45,17 +56,50 @@ def enable(root: str | Path | None = None, programs: bool = True) -> Path | None
     import jax
 
     root = default_cache_dir() if root is None else Path(root).expanduser()
+    folders = (root, root / "xla", root / "programs")
     try:
-        (root / "xla").mkdir(parents=True, exist_ok=True)
-        (root / "programs").mkdir(parents=True, exist_ok=True)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        for folder in folders:  # new ones private to this user (parents keep the default)
+            folder.mkdir(mode=0o700, exist_ok=True)
     except OSError as e:
         print(f"nsi-jax: note: caches off ({root}: {e.strerror or e})", file=sys.stderr)
         disable()
         return None
+    warn_if_shared(folders)
     _set_xla_cache(True, root / "xla")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     _state["root"] = root if programs else None
     return root
+
+
+def shared_folders(folders) -> list[Path]:
+    """Those of ``folders`` that a user other than this process's can write: group- or
+    world-writable (a sticky bit does not help: others can still add entries), or owned by
+    another user."""
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    shared = []
+    for folder in map(Path, folders):
+        try:
+            st = folder.stat()
+        except OSError:
+            continue
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) or (uid is not None and st.st_uid != uid):
+            shared.append(folder)
+    return shared
+
+
+def warn_if_shared(folders) -> None:
+    """One :class:`CacheFolderWarning` naming the ``folders`` others can write, and the fix."""
+    shared = shared_folders(folders)
+    if shared:
+        names = " ".join(str(f) for f in shared)
+        warnings.warn(
+            f"nsi_jax cache folder {names} can be written by other users, who could then choose "
+            f"the programs this process runs; fix: chmod go-w {names} (and own it), or set "
+            f"{CACHE_ENV} to a folder of your own",
+            CacheFolderWarning,
+            stacklevel=3,
+        )
 
 
 def _set_xla_cache(on: bool, folder: Path | None = None) -> None:

@@ -33,7 +33,7 @@ from .dynamics import coriolis_times, gravity_torque, terms
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .errors import ConfigError
 from .gains import Gains
-from .program_cache import CachedProgram, program_jit, robot_digest
+from .program_cache import CachedProgram, program_jit, register_tree_class, robot_digest
 from .robot import Robot
 from .sim import ee_wrench_to_xfrc
 from .target import Target
@@ -42,6 +42,7 @@ Remat = Literal["none", "step", "window"]
 REMAT_MODES: tuple[str, ...] = ("none", "step", "window")
 
 
+@register_tree_class  # the output of the stored episode programs
 class EpisodeOutput(NamedTuple):
     """Per-episode result: metrics and the decimated envelope.
 

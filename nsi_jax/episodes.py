@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import from_dict, load_yaml, to_dict
 from .errors import ConfigError
-from .program_cache import program_jit
+from .program_cache import program_jit, register_tree_class
 from .robot import Robot
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
@@ -213,6 +213,7 @@ class EpisodeSpec:
         return dataclasses.replace(self, **changes)
 
 
+@register_tree_class  # the output of the stored sampler program
 class Episodes(NamedTuple):
     """Sampled episodes (pytree; leading batch axis when batched). k = pushes per episode.
 

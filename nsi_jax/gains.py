@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigError
+from .program_cache import register_tree_class
 
 if TYPE_CHECKING:
     from .robot import Robot
@@ -29,6 +30,7 @@ if TYPE_CHECKING:
 DAMPING_MODES = ("inertia", "unit_mass", "absolute")
 
 
+@register_tree_class  # storable in a program's output tree (its modes are plain strings)
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Gains:

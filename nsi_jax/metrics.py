@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import linalg as la
+from .program_cache import register_tree_class
 
 
 class Accumulator(NamedTuple):
@@ -110,6 +111,7 @@ def update(
     )
 
 
+@register_tree_class  # an output of the stored episode programs
 class EpisodeMetrics(NamedTuple):
     """Per-episode results (leading batch axis when batched).
 

@@ -5,7 +5,12 @@ cache skips the XLA compile but not the trace. :class:`CachedProgram` wraps a ji
 of pytrees: on its first call it looks for a serialized copy (``jax.export``) keyed by
 everything the trace depends on, and runs that copy when found, tracing and writing it when
 not. A corrupt, truncated or stale entry is detected (checksum, recorded key ingredients) and
-rebuilt with a :class:`ProgramCacheWarning`; it never fails a run. The deserialized program is
+rebuilt with a :class:`ProgramCacheWarning`; it never fails a run. An entry is data only: a
+JSON header (key ingredients, input placement, PRNG key kinds, the output tree structure as
+plain data) and ``jax.export``'s serialized StableHLO; nothing in it is unpickled, evaluated or
+imported, and the output tree names only classes registered here (:func:`register_tree_class`).
+The checksum catches damage, not a writer: whoever can write the folder chooses the programs
+this process runs, so it must be writable by its user only. The deserialized program is
 then compiled through JAX's persistent cache, so a warm start costs a file read and a cache
 load; :func:`prefetch` does both in a background thread (XLA releases the GIL while it loads
 an executable) while the command still imports and loads its robot, with :func:`remember` /
@@ -23,11 +28,11 @@ digest of nsi_jax's own source files (so an edited checkout never runs a stale p
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import functools
 import hashlib
 import json
 import os
-import pickle
 import re
 import tempfile
 import threading
@@ -44,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-MAGIC = b"NSIPROG1\n"
+MAGIC = b"NSIPROG2\n"  # 2: JSON header + serialized jax.export bytes (1 was a pickle)
 SUFFIX = ".nsiprog"
 _UNTRACED_SOURCES = ("cli.py", "report.py")
 MAX_ENTRIES = 64  # oldest entries beyond this are deleted when a new one is written
@@ -176,6 +181,123 @@ def _abstract(x) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding)
 
 
+# -- tree structures as plain data --------------------------------------------------------------
+# An output tree is stored as nested [kind, aux, children] lists ("*" for a leaf): kind is
+# "tuple", "list", "dict", "None" or the name of a class registered with register_tree_class;
+# aux is the node's static data (dict keys, a dataclass's static fields) as JSON values, tuples
+# written {"tuple": [...]}. Reading one resolves kinds through that registry only, and checks
+# each node's arity against its class before jax builds it (a custom node with missing
+# children crashes jaxlib's unflatten).
+
+# registered name -> (class, number of children, number of static fields or None: no aux)
+_TREE_CLASSES: dict[str, tuple[type, int, int | None]] = {}
+_BUILTIN_NODES: dict[str, type] = {"tuple": tuple, "list": list, "dict": dict, "None": type(None)}
+_BUILTIN_KINDS = {cls: kind for kind, cls in _BUILTIN_NODES.items()}
+_LEAF = "*"
+_LEAF_DEF = jax.tree.structure(0)
+
+
+def _class_name(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def register_tree_class(cls: type) -> type:
+    """Allow ``cls`` in the output tree of a stored program: a NamedTuple, or a dataclass
+    registered with ``jax.tree_util.register_dataclass`` (static fields marked
+    ``metadata={"static": True}``, holding plain data: strings, numbers, tuples). Returns
+    ``cls``, so it can decorate the class. A program whose outputs hold an unregistered class
+    still runs, but is not written (a :class:`ProgramCacheWarning` names the class)."""
+    if isinstance(cls, type) and issubclass(cls, tuple) and hasattr(cls, "_fields"):
+        arity: tuple[int, int | None] = (len(cls._fields), None)
+    elif isinstance(cls, type) and dataclasses.is_dataclass(cls):
+        static = [bool(f.metadata.get("static", False)) for f in dataclasses.fields(cls)]
+        arity = (static.count(False), static.count(True))
+    else:
+        raise TypeError(f"register_tree_class takes a NamedTuple or a dataclass, not {cls!r}")
+    _TREE_CLASSES[_class_name(cls)] = (cls, *arity)
+    return cls
+
+
+def _check_arity(kind: str, aux, n_children: int) -> None:
+    """ValueError unless a node of ``kind`` with static data ``aux`` may have ``n_children``."""
+    if kind == "dict":
+        if not (isinstance(aux, list) and len(aux) == n_children == len(set(map(repr, aux)))):
+            raise ValueError("dict keys do not match its entries")
+    elif kind in ("tuple", "list", "None"):
+        if aux is not None or (kind == "None" and n_children):
+            raise ValueError(f"{kind} node with static data or children")
+    else:
+        _, n, n_aux = _TREE_CLASSES[kind]
+        ok = aux is None if n_aux is None else isinstance(aux, tuple) and len(aux) == n_aux
+        if not ok or n != n_children:
+            raise ValueError(f"{kind} node does not match its fields")
+
+
+def _aux_to_data(x):
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    if isinstance(x, (tuple, list)):
+        items = [_aux_to_data(v) for v in x]
+        return {"tuple": items} if isinstance(x, tuple) else items
+    raise ValueError(f"static tree data of type {type(x).__name__} is not plain data")
+
+
+def _aux_from_data(x):
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    if isinstance(x, list):
+        return [_aux_from_data(v) for v in x]
+    if isinstance(x, dict) and list(x) == ["tuple"] and isinstance(x["tuple"], list):
+        return tuple(_aux_from_data(v) for v in x["tuple"])
+    raise ValueError("malformed static tree data")
+
+
+def tree_to_data(treedef) -> Any:
+    """``treedef`` as JSON-serializable data; ValueError for a class not registered with
+    :func:`register_tree_class` or static data that is not plain."""
+    node = treedef.node_data()
+    if node is None:
+        return _LEAF
+    cls, aux = node
+    kind = _BUILTIN_KINDS.get(cls)
+    if kind is None:
+        kind = _class_name(cls)
+        if _TREE_CLASSES.get(kind, (None,))[0] is not cls:
+            raise ValueError(f"output class {kind} is not registered (register_tree_class)")
+    children = treedef.children()
+    _check_arity(kind, aux, len(children))  # written only if it will read back
+    return [kind, _aux_to_data(aux), [tree_to_data(c) for c in children]]
+
+
+def tree_from_data(data) -> Any:
+    """The treedef that :func:`tree_to_data` wrote; ValueError for anything else (an unknown
+    kind, a node whose static data does not fit its children)."""
+    treedef = _node_from_data(data)
+    # the registered classes build it and flatten back to it (no stray or missing children)
+    if jax.tree.structure(treedef.unflatten([0] * treedef.num_leaves)) != treedef:
+        raise ValueError("tree structure does not rebuild itself")
+    return treedef
+
+
+def _node_from_data(data):
+    if data == _LEAF:
+        return _LEAF_DEF
+    if not (isinstance(data, list) and len(data) == 3 and isinstance(data[0], str)):
+        raise ValueError("malformed tree structure")
+    kind, aux, children = data[0], _aux_from_data(data[1]), data[2]
+    if kind in _BUILTIN_NODES:
+        cls = _BUILTIN_NODES[kind]
+    elif kind in _TREE_CLASSES:
+        cls = _TREE_CLASSES[kind][0]
+    else:
+        raise ValueError(f"tree node {kind[:80]!r} is not a registered class")
+    if not isinstance(children, list):
+        raise ValueError("malformed tree structure")
+    _check_arity(kind, aux, len(children))
+    nodes = [_node_from_data(c) for c in children]
+    return _LEAF_DEF.from_node_data_and_children(jax.tree_util.default_registry, (cls, aux), nodes)
+
+
 class CachedProgram:
     """A jitted function of pytrees, run through a serialized copy kept in ``directory``.
 
@@ -243,16 +365,14 @@ class CachedProgram:
 
     def _load_or_export(self, args, ingredients, digest) -> Callable:
         path = self.path_for(digest)
-        entry, compiled = _take_prefetched(path, ingredients)
-        self.last_prefetched = compiled is not None
-        if entry is None and path.exists():
-            entry = self._read(path, ingredients)
-        self.last_source = "exported" if entry is None else "loaded"
-        if entry is None:
+        avals = [_abstract(_to_data(x)) for x in jax.tree.leaves(args)]
+        loaded = self._load(path, ingredients, avals)
+        self.last_source = "exported" if loaded is None else "loaded"
+        if loaded is None:
             entry = self._export(args)
             self._write(path, ingredients, entry)
-        if compiled is None:
-            compiled = _compile(entry, [_abstract(_to_data(x)) for x in jax.tree.leaves(args)])
+            loaded = entry, _compile(entry, avals)
+        entry, compiled = loaded
         _USED.append(path)
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
@@ -272,6 +392,32 @@ class CachedProgram:
             return jax.tree.unflatten(out_tree, outs)
 
         return run
+
+    def _load(self, path: Path, ingredients: Mapping[str, Any], avals):
+        """(entry, compiled) of the entry at ``path`` (prefetched or read now) if it exists and
+        is usable for inputs ``avals``; None otherwise, with a warning for an unusable one."""
+        entry, compiled = _take_prefetched(path, ingredients)
+        self.last_prefetched = compiled is not None
+        if entry is None and not path.exists():
+            return None
+        try:
+            if entry is None:
+                header, entry = _read_entry(path)
+                if header["ingredients"] != json.loads(json.dumps(ingredients, default=str)):
+                    raise ValueError("recorded key ingredients differ")
+            entry = _with_out_tree(entry, len(avals))
+            if compiled is None:
+                compiled = _compile(entry, avals)
+            os.utime(path)  # recently used: kept by the pruning
+            return entry, compiled
+        except Exception as e:  # any unusable entry is rebuilt, never fatal
+            self.last_prefetched = False
+            warnings.warn(
+                f"nsi_jax program cache: {path.name} unusable ({_short(e)}); rebuilding it",
+                ProgramCacheWarning,
+                stacklevel=5,
+            )
+            return None
 
     def _export(self, args) -> dict[str, Any]:
         leaves, in_tree = jax.tree.flatten(args)
@@ -304,35 +450,25 @@ class CachedProgram:
         }
 
     # -- files -----------------------------------------------------------------------------
-    def _read(self, path: Path, ingredients: Mapping[str, Any]) -> dict[str, Any] | None:
-        """The entry at ``path``, or None (with a warning) if it is unusable."""
-        try:
-            header, entry = _read_entry(path)
-            if header["ingredients"] != json.loads(json.dumps(ingredients, default=str)):
-                raise ValueError("recorded key ingredients differ")
-            os.utime(path)  # recently used: kept by the pruning
-            return entry
-        except Exception as e:  # any unreadable entry is rebuilt, never fatal
-            warnings.warn(
-                f"nsi_jax program cache: {path.name} unusable ({e}); rebuilding it",
-                ProgramCacheWarning,
-                stacklevel=4,
-            )
-            return None
-
     def _write(self, path: Path, ingredients: Mapping[str, Any], entry: Mapping) -> None:
-        body = pickle.dumps(dict(entry), protocol=pickle.HIGHEST_PROTOCOL)
-        header = json.dumps(
-            {
-                "ingredients": ingredients,
-                "body_bytes": len(body),
-                "body_sha256": hashlib.sha256(body).hexdigest(),
-                "created_unix_s": time.time(),
-            },
-            default=str,
-        ).encode()
+        body = entry["serialized"]
         tmp = None
         try:
+            header = json.dumps(
+                {
+                    "ingredients": ingredients,
+                    "body_bytes": len(body),
+                    "body_sha256": hashlib.sha256(body).hexdigest(),
+                    "created_unix_s": time.time(),
+                    "program": {
+                        "placement": entry["placement"],
+                        "in_key_impls": entry["in_key_impls"],
+                        "out_key_impls": entry["out_key_impls"],
+                        "out_tree": tree_to_data(entry["out_tree"]),
+                    },
+                },
+                default=str,
+            ).encode()
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=SUFFIX)
             with os.fdopen(fd, "wb") as f:
@@ -340,9 +476,10 @@ class CachedProgram:
             os.replace(tmp, path)
             tmp = None
             _prune(path.parent)
-        except OSError as e:
+        except (OSError, ValueError) as e:
+            reason = e.strerror if isinstance(e, OSError) and e.strerror else e
             warnings.warn(
-                f"nsi_jax program cache: cannot write {path} ({e.strerror or e}); "
+                f"nsi_jax program cache: cannot write {path} ({reason}); "
                 "the next run will trace again",
                 ProgramCacheWarning,
                 stacklevel=4,
@@ -352,9 +489,16 @@ class CachedProgram:
                 Path(tmp).unlink(missing_ok=True)
 
 
+def _short(e: Exception, limit: int = 200) -> str:
+    """An exception as one short line (a deserializer's message can be long)."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _read_entry(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(header, entry) of the file at ``path``; raises ValueError if it is not a complete,
-    intact entry (wrong magic, truncated, checksum)."""
+    """(header, entry) of the file at ``path``, the entry's output tree still as data (see
+    :func:`_with_out_tree`); raises ValueError if it is not a complete, intact, well-formed
+    entry (wrong magic, truncated, checksum, a field of the wrong type)."""
     raw = path.read_bytes()
     if not raw.startswith(MAGIC):
         raise ValueError("not an nsi_jax program file")
@@ -362,11 +506,68 @@ def _read_entry(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     header_len = int.from_bytes(raw[pos : pos + 8], "little")
     header = json.loads(raw[pos + 8 : pos + 8 + header_len])
     body = raw[pos + 8 + header_len :]
-    if len(body) != header["body_bytes"]:
-        raise ValueError(f"truncated ({len(body)} of {header['body_bytes']} bytes)")
-    if hashlib.sha256(body).hexdigest() != header["body_sha256"]:
+    if not isinstance(header, dict) or not isinstance(header.get("program"), dict):
+        raise ValueError("malformed header")
+    if len(body) != header.get("body_bytes"):
+        raise ValueError(f"truncated ({len(body)} of {header.get('body_bytes')} bytes)")
+    if hashlib.sha256(body).hexdigest() != header.get("body_sha256"):
         raise ValueError("checksum mismatch")
-    return header, pickle.loads(body)
+    program = header["program"]
+    entry = {
+        "serialized": body,
+        "placement": _placement_from_data(program.get("placement")),
+        "in_key_impls": _key_impls(program.get("in_key_impls")),
+        "out_key_impls": _key_impls(program.get("out_key_impls")),
+        "out_tree_data": program.get("out_tree"),
+    }
+    return header, entry
+
+
+def _with_out_tree(entry: Mapping[str, Any], n_inputs: int) -> dict[str, Any]:
+    """A read entry with its output tree rebuilt (through the registered classes: called where
+    the program runs, after its modules are imported), checked against its own counts."""
+    if "out_tree" in entry:
+        return dict(entry)
+    out_tree = tree_from_data(entry["out_tree_data"])
+    if len(entry["in_key_impls"]) != n_inputs:
+        raise ValueError(f"{len(entry['in_key_impls'])} inputs recorded, called with {n_inputs}")
+    if out_tree.num_leaves != len(entry["out_key_impls"]):
+        raise ValueError("output tree and outputs differ in length")
+    return {**entry, "out_tree": out_tree}
+
+
+def _key_impls(data) -> list[str | None]:
+    if not isinstance(data, list) or not all(x is None or isinstance(x, str) for x in data):
+        raise ValueError("malformed PRNG key kinds")
+    return data
+
+
+def _placement_from_data(data) -> dict[str, Any] | None:
+    """A placement as :func:`_placement` made it, from its JSON form (lists back to tuples)."""
+    if data is None:
+        return None
+
+    def axes(x):
+        if x is None or isinstance(x, str):
+            return x
+        if isinstance(x, list) and all(isinstance(a, str) for a in x):
+            return tuple(x)
+        raise ValueError("malformed partition spec")
+
+    try:
+        names, sizes, specs = data["axis_names"], data["axis_sizes"], data["specs"]
+        ok = all(isinstance(n, str) for n in names) and all(
+            isinstance(k, int) and k > 0 for k in sizes
+        )
+        if not ok or len(names) != len(sizes):
+            raise ValueError
+        return {
+            "axis_names": list(names),
+            "axis_sizes": list(sizes),
+            "specs": [None if s is None else tuple(axes(a) for a in s) for s in specs],
+        }
+    except (KeyError, TypeError, ValueError):
+        raise ValueError("malformed placement") from None
 
 
 def _placement(avals) -> dict[str, Any] | None:
@@ -473,7 +674,6 @@ def _take_prefetched(path: Path, ingredients: Mapping[str, Any]):
         return None, None
     if recorded != json.loads(json.dumps(ingredients, default=str)):
         return None, None
-    os.utime(path)
     return entry, compiled
 
 

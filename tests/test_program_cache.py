@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 import subprocess
 import sys
 import warnings
@@ -18,13 +19,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import suite_xla_cache
 
 import nsi_jax
-from nsi_jax import engine, program_cache
+from nsi_jax import cache, engine, program_cache
 from nsi_jax.episodes import EpisodeSpec
 from nsi_jax.program_cache import CachedProgram, ProgramCacheWarning
 
 
+@program_cache.register_tree_class
 class Out(NamedTuple):
     y: jax.Array
     key: jax.Array
@@ -145,6 +148,200 @@ def test_corrupt_entry_is_rebuilt_with_a_warning(tmp_path, damage):
         again = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
         again(*args)
     assert again.last_source == "loaded"
+
+
+class _OpensAMarker:
+    """A pickle that, when loaded, creates the file ``path`` (any code would run the same way)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _replace_body(path, body: bytes) -> None:
+    """Give the entry at ``path`` a new body, with a header that matches it (as anyone who can
+    write the folder could): checksum and length recomputed, everything else kept."""
+    raw = path.read_bytes()
+    magic = raw[: raw.index(b"\n") + 1]
+    n = int.from_bytes(raw[len(magic) : len(magic) + 8], "little")
+    header = json.loads(raw[len(magic) + 8 : len(magic) + 8 + n])
+    header.update(body_bytes=len(body), body_sha256=program_cache.hashlib.sha256(body).hexdigest())
+    text = json.dumps(header).encode()
+    path.write_bytes(magic + len(text).to_bytes(8, "little") + text + body)
+
+
+def _edit_header(path, edit) -> None:
+    raw = path.read_bytes()
+    m = len(program_cache.MAGIC)
+    n = int.from_bytes(raw[m : m + 8], "little")
+    header = json.loads(raw[m + 8 : m + 8 + n])
+    edit(header)
+    text = json.dumps(header).encode()
+    path.write_bytes(raw[:m] + len(text).to_bytes(8, "little") + text + raw[m + 8 + n :])
+
+
+def test_an_entry_that_would_run_code_is_not_run(tmp_path):
+    """An entry whose body is a pickle that runs code when loaded, with a header that matches
+    it: nothing of it runs (no marker file), the call warns once, rebuilds the program and
+    gives the traced result. (Entries were pickles before: this opened the marker.)"""
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)
+    (path,) = tmp_path.glob("toy-*.nsiprog")
+    marker = tmp_path / "marker"
+    _replace_body(path, pickle.dumps({"serialized": _OpensAMarker(marker)}))
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = prog(*args)
+    assert not marker.exists()
+    rebuilt = [w for w in caught if issubclass(w.category, ProgramCacheWarning)]
+    assert len(rebuilt) == 1 and "rebuilding" in str(rebuilt[0].message), caught
+    assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
+    program_cache.prefetch([path])  # the background reader does not run it either
+    program_cache._join_prefetch_threads()
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        "unknown_class",
+        "os_class",
+        "tree_shape",
+        "dict_keys",
+        "key_kind",
+        "placement",
+        "no_program",
+    ],
+)
+def test_a_tampered_header_is_rebuilt_with_a_warning(tmp_path, edit):
+    """A header edited by hand (or by someone else) with a valid checksum: an output tree
+    naming a class that is not registered (not imported either), one that does not fit its
+    outputs, malformed key kinds or placement, a missing program record: one warning, rebuilt,
+    the traced result."""
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)
+    (path,) = tmp_path.glob("toy-*.nsiprog")
+
+    def tamper(header):
+        program = header["program"]
+        if edit == "unknown_class":
+            program["out_tree"][0] = "nsi_jax_never_imported.Evil"
+        elif edit == "os_class":
+            program["out_tree"][0] = "subprocess.Popen"
+        elif edit == "tree_shape":
+            program["out_tree"][2].append("*")
+        elif edit == "dict_keys":
+            program["out_tree"] = ["dict", ["a"], ["*", "*"]]
+        elif edit == "key_kind":
+            program["out_key_impls"] = [{"__class__": "os.system"}, None]
+        elif edit == "placement":
+            program["placement"] = {"axis_names": ["x"], "axis_sizes": [-1], "specs": [0]}
+        else:
+            del header["program"]
+
+    _edit_header(path, tamper)
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    with pytest.warns(ProgramCacheWarning, match="rebuilding"):
+        out = prog(*args)
+    assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
+    assert "nsi_jax_never_imported" not in sys.modules
+
+
+class _Unregistered(NamedTuple):
+    y: jax.Array
+
+
+def test_an_output_class_not_registered_runs_unstored(tmp_path):
+    """A program whose output holds a class nobody registered cannot be stored as data: it
+    runs (the exported copy's result), one warning names the class, and no file is left."""
+    fn = jax.jit(lambda x: _Unregistered(x * 2.0))
+    prog = CachedProgram(fn, "unregistered", {"v": 1}, tmp_path)
+    with pytest.warns(ProgramCacheWarning, match="_Unregistered is not registered"):
+        out = prog(jnp.arange(3.0))
+    assert isinstance(out, _Unregistered) and np.array_equal(out.y, [0.0, 2.0, 4.0])
+    assert list(tmp_path.glob("*.nsiprog")) == []
+
+
+def test_tree_structures_round_trip_as_plain_data(panda):
+    """The pytrees nsi_jax's programs take and return, written as JSON and read back, are the
+    same structure (dataclass static fields, dict keys, None, nested NamedTuples)."""
+    from tuning.objective import EpisodeGrads, LossTerms
+
+    terms = LossTerms(*range(7))
+    trees = [
+        Out(1, 2),
+        EpisodeGrads(0, {"b": 1, "a": {"x": 2, "y": None}}, terms),
+        (nsi_jax.Gains.default(panda), [1, (2,)], None),
+        engine.EpisodeOutput(nsi_jax.metrics.EpisodeMetrics(*range(16)), 0),
+    ]
+    for tree in trees:
+        treedef = jax.tree.structure(tree)
+        data = json.loads(json.dumps(program_cache.tree_to_data(treedef)))
+        assert program_cache.tree_from_data(data) == treedef
+    # a class whose name is not registered is refused, whatever it names
+    with pytest.raises(ValueError, match="not a registered class"):
+        program_cache.tree_from_data(["builtins.eval", None, []])
+    # mutated structures (children added or dropped, kinds and static data swapped): each is
+    # refused with a ValueError or reads back as a structure that rebuilds itself; none
+    # crashes the process (a custom node short of children would crash jaxlib's unflatten)
+    rng = np.random.default_rng(0)
+    kinds = ["tuple", "list", "dict", "None", "nsi_jax.gains.Gains", program_cache._class_name(Out)]
+    auxes = [None, ["a"], ["a", "b"], {"tuple": ["inertia", "inertia"]}, {"tuple": []}, 3]
+    samples = [program_cache.tree_to_data(jax.tree.structure(t)) for t in trees]
+
+    def mutate(node):
+        if node == "*" or rng.random() < 0.5:
+            return node if rng.random() < 0.8 else [kinds[rng.integers(6)], None, []]
+        kind, aux, children = node
+        r = rng.random()
+        children = [mutate(c) for c in children]
+        if r < 0.2:
+            children = children[:-1]
+        elif r < 0.4:
+            children = [*children, "*"]
+        elif r < 0.6:
+            kind = kinds[rng.integers(len(kinds))]
+        elif r < 0.8:
+            aux = auxes[rng.integers(len(auxes))]
+        return [kind, aux, children]
+
+    refused = 0
+    for i in range(300):
+        data = mutate(samples[i % len(samples)])
+        try:
+            treedef = program_cache.tree_from_data(data)
+        except ValueError:
+            refused += 1
+            continue
+        assert jax.tree.structure(treedef.unflatten([0] * treedef.num_leaves)) == treedef
+    assert 0 < refused < 300
+
+
+def test_a_cache_folder_others_can_write_is_named_with_the_fix(tmp_path):
+    """New cache folders are private (0700); an existing one that the group or others can
+    write gets one warning naming it and the fix."""
+    root = tmp_path / "new"
+    try:
+        assert cache.enable(root) == root
+        for folder in (root, root / "xla", root / "programs"):
+            assert folder.stat().st_mode & 0o077 == 0, oct(folder.stat().st_mode)
+        shared = tmp_path / "shared"
+        (shared / "programs").mkdir(parents=True)
+        os.chmod(shared / "programs", 0o777)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cache.enable(shared)
+        lines = [str(w.message) for w in caught if issubclass(w.category, cache.CacheFolderWarning)]
+        assert len(lines) == 1 and "\n" not in lines[0], lines
+        assert f"chmod go-w {shared / 'programs'}" in lines[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", cache.CacheFolderWarning)
+            cache.enable(root)  # private: no warning
+    finally:
+        suite_xla_cache()
 
 
 def test_unwritable_folder_warns_and_runs(tmp_path):

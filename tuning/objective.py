@@ -40,7 +40,7 @@ from nsi_jax.controller import ControllerConfig
 from nsi_jax.episodes import EpisodeSpec, PushSpec, RandomizationSpec, SensingSpec, TimingSpec
 from nsi_jax.errors import ConfigError
 from nsi_jax.metrics import EpisodeMetrics
-from nsi_jax.program_cache import program_jit
+from nsi_jax.program_cache import program_jit, register_tree_class
 from nsi_jax.robot import Robot
 
 from .params import Parameterization, Theta
@@ -96,6 +96,7 @@ class ObjectiveSpec:
         return to_dict(self)
 
 
+@register_tree_class  # in the outputs of the stored gradient and loss programs
 class LossTerms(NamedTuple):
     """Per-episode loss and its parts (leading batch axis when batched)."""
 
@@ -123,6 +124,7 @@ def episode_loss(m: EpisodeMetrics, objective: ObjectiveSpec, diverge_error_m: f
     return LossTerms(loss, position, rotation, null, effort, saturation, divergence)
 
 
+@register_tree_class  # the output of the stored gradient program
 class EpisodeGrads(NamedTuple):
     """What the compiled gradient program returns for a minibatch (leading batch axis B):
     per-episode loss, gradient w.r.t. θ (a θ-shaped tree of (B, ...) leaves) and loss terms.
