@@ -415,7 +415,7 @@ class CachedProgram:
             warnings.warn(
                 f"nsi_jax program cache: {path.name} unusable ({_short(e)}); rebuilding it",
                 ProgramCacheWarning,
-                stacklevel=5,
+                stacklevel=4,
             )
             return None
 
@@ -714,7 +714,9 @@ def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Pa
         return []
     try:
         names = json.loads(_hint_path(Path(directory), hint_key).read_text())
-        return [Path(directory) / str(n) for n in names if str(n).endswith(SUFFIX)]
+        # entries of this folder only (a note naming a path elsewhere is skipped)
+        names = [str(n) for n in names]
+        return [Path(directory) / n for n in names if n.endswith(SUFFIX) and Path(n).name == n]
     except (OSError, ValueError, TypeError):
         return []
 

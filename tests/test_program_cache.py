@@ -199,9 +199,11 @@ def test_an_entry_that_would_run_code_is_not_run(tmp_path):
     rebuilt = [w for w in caught if issubclass(w.category, ProgramCacheWarning)]
     assert len(rebuilt) == 1 and "rebuilding" in str(rebuilt[0].message), caught
     assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
+    _replace_body(path, pickle.dumps({"serialized": _OpensAMarker(marker)}))
     program_cache.prefetch([path])  # the background reader does not run it either
     program_cache._join_prefetch_threads()
     assert not marker.exists()
+    assert program_cache._PREFETCHED.pop(path).exception() is not None  # refused there too
 
 
 @pytest.mark.parametrize(
@@ -450,6 +452,10 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     program_cache.remember(tmp_path, {"command": "toy"})
     (path,) = program_cache.recall(tmp_path, {"command": "toy"})  # this folder's entries only
     assert path.name.startswith("toy-") and program_cache.recall(tmp_path, {"other": 1}) == []
+    # a note naming files outside the folder: skipped (only this folder's entries are read)
+    hint = program_cache._hint_path(tmp_path, {"command": "elsewhere"})
+    hint.write_text(json.dumps(["../x.nsiprog", str(tmp_path / "y.nsiprog"), path.name]))
+    assert program_cache.recall(tmp_path, {"command": "elsewhere"}) == [path]
     program_cache.prefetch([path, tmp_path / "missing.nsiprog"])
     prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
     out = prog(*args)
