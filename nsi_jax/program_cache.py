@@ -408,6 +408,7 @@ class CachedProgram:
             entry = _with_out_tree(entry, len(avals))
             if compiled is None:
                 compiled = _compile(entry, avals)
+            _check_outputs(compiled, entry)
             os.utime(path)  # recently used: kept by the pruning
             return entry, compiled
         except Exception as e:  # any unusable entry is rebuilt, never fatal
@@ -534,6 +535,18 @@ def _with_out_tree(entry: Mapping[str, Any], n_inputs: int) -> dict[str, Any]:
     if out_tree.num_leaves != len(entry["out_key_impls"]):
         raise ValueError("output tree and outputs differ in length")
     return {**entry, "out_tree": out_tree}
+
+
+def _check_outputs(compiled, entry: Mapping[str, Any]) -> None:
+    """ValueError unless the compiled program's outputs are what the header says they are (as
+    many, PRNG key data of the recorded kind where it records one), so the calls cannot fail."""
+    outs = jax.tree.leaves(compiled.out_info)
+    if len(outs) != len(entry["out_key_impls"]):
+        raise ValueError(f"{len(outs)} outputs, {len(entry['out_key_impls'])} recorded")
+    for out, impl in zip(outs, entry["out_key_impls"], strict=True):
+        if impl is not None:
+            wrap = functools.partial(jax.random.wrap_key_data, impl=impl)
+            jax.eval_shape(wrap, jax.ShapeDtypeStruct(out.shape, out.dtype))
 
 
 def _key_impls(data) -> list[str | None]:

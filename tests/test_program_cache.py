@@ -214,6 +214,9 @@ def test_an_entry_that_would_run_code_is_not_run(tmp_path):
         "tree_shape",
         "dict_keys",
         "key_kind",
+        "key_kind_name",
+        "key_on_float",
+        "output_count",
         "placement",
         "no_program",
     ],
@@ -239,6 +242,13 @@ def test_a_tampered_header_is_rebuilt_with_a_warning(tmp_path, edit):
             program["out_tree"] = ["dict", ["a"], ["*", "*"]]
         elif edit == "key_kind":
             program["out_key_impls"] = [{"__class__": "os.system"}, None]
+        elif edit == "key_kind_name":
+            program["out_key_impls"] = [None, "os.system"]
+        elif edit == "key_on_float":  # y is float32 data, not a key's
+            program["out_key_impls"] = ["threefry2x32", "threefry2x32"]
+        elif edit == "output_count":  # a tree and key kinds for three outputs; the program has 2
+            program["out_key_impls"].append(None)
+            program["out_tree"] = ["tuple", None, ["*", "*", "*"]]
         elif edit == "placement":
             program["placement"] = {"axis_names": ["x"], "axis_sizes": [-1], "specs": [0]}
         else:
