@@ -19,12 +19,14 @@ Bases ``Z`` have shape ``(r, n)``; their rows span the right null space of the t
   σ_min(J) = 0.2). Kept as explicit options.
 * :func:`basis_max_volume` (any r ≥ 1; the "auto" basis for r ≥ 2): the partitioned basis on
   the split of largest |det J_m| among all C(n, m) (computed from the maximal minors, no
-  LAPACK), scaled to unit size: entries ≤ 1, singular values in [1, √(1 + m r)] at every
-  full-rank J, whatever the column scales, shrinking to 0 only where all maximal minors do
-  (a kinematic singularity). The split is a pure function of J (no hysteresis: P does not
-  depend on it beyond the ε fade, ~1e-9). Some switch is unavoidable: for r = 2, n = 8 not
-  even one continuous nonvanishing null vector exists on all full-rank J (it would be a
-  section of the circle bundle SO(8) → SO(8)/SO(2), but π₁(SO(8)) = Z/2 has no Z factor).
+  LAPACK), at a fixed size K = :data:`SCALE_MAX_VOLUME`: entries ≤ K, singular values in
+  [K, K√(1 + m r)] at every full-rank J, whatever the column scales. It fades (shrinks to 0)
+  only where the chosen minor u is small against Hadamard's bound ∏‖J_i‖ (the rows of J):
+  below :data:`FADE_RATIO_MAX_VOLUME` times it; above, the fade factor is exactly 1. The
+  split is a pure function of J (no hysteresis: P does not depend on it beyond the ε damping,
+  ~1e-12). Some switch is unavoidable: for r = 2, n = 8 not even one continuous nonvanishing
+  null vector exists on all full-rank J (it would be a section of the circle bundle
+  SO(8) → SO(8)/SO(2), but π₁(SO(8)) = Z/2 has no Z factor).
 * :func:`basis_orthonormal`: orthonormal rows (QR or SVD of ``Jᵀ``), the test oracle.
 
 Projectors ``(n, n)``:
@@ -52,14 +54,20 @@ O(1) inertia ratio). Measured in float64 with the default ε over 200 random pos
 Panda-like magnitudes (linear ×0.3, median w = 0.7, min 0.03): median 1.8e-10, max 1.3e-7;
 orthonormal basis (ρ = O(1)): ≤ 2e-10. For r ≥ 2, in the eigenbasis y_i of Z M Zᵀ
 (eigenvalues g_i), P_ε = Σ_i ρ_i/(ρ_i + ε) · M y_iᵀ y_i / g_i with ρ_i = g_i/(tr(M)/n): each
-null-space direction fades on its own. With the max-volume basis (σ_min(Z) ≥ 1 at unit
-scale) ρ_min ≥ κ·d²/(d² + δ²) (κ = λ_min(M)/(tr(M)/n), d the chosen maximal minor, δ =
-:data:`DELTA_MAX_VOLUME`), so the relative fade is ≲ ε/κ at every posture with d ≫ δ,
-independent of the column scales. Measured in float64 with the defaults, controller P vs
-Khatib's at random postures with σ_min(J) > 0.1: panda_rail (r = 2, κ ≈ 0.014, d ≥ 0.04)
-max 6.5e-9 over 87 postures; panda_xyrail (r = 3, κ ≈ 0.008) max 5.2e-9 over 96 (the
-orthonormal basis: 5.1e-9 and 8.4e-9); without the rescaling (δ = 1: about Z̄ = d·Z_S,
-ρ ~ κ d²) the same split reaches 5.7e-7. ``eps=0`` gives the exact (undamped) formula.
+null-space direction fades on its own. With the max-volume basis (σ_min(Z) ≥ K f, f the
+fade factor of :func:`basis_max_volume`) ρ_min ≥ κ·K²·f² (κ = λ_min(M)/(tr(M)/n)), so the
+relative distance from the exact projector is ≲ ε/(κK²) ≈ 1e-11 wherever f = 1, i.e. wherever
+u ≥ a·∏‖J_i‖ (a = :data:`FADE_RATIO_MAX_VOLUME`), a bound that no scale of J enters.
+Measured in float64 with the defaults, the controller's P₃ τ₀ vs the exact law (orthonormal
+basis from an SVD, undamped) at 200 random postures (MuJoCo terms): panda_rail (r = 2,
+κ ≥ 0.013) max 4.8e-12, panda_xyrail (r = 3, κ ≥ 0.007) max 9.3e-12 (all 200 postures; the
+orthonormal basis with the same ε: 7.5e-9 and 9.5e-9; the earlier absolute fade
+u/√(u² + 0.1²) of unit size: 1.6e-7 and 1.4e-7). Along a straight path into a rank-5 J the
+fade starts (u = a·∏‖J_i‖) at σ_min(J) ≈ 4.5e-3 (panda_rail) and 8.4e-3 (panda_xyrail), P₃
+is still within 5e-8 of exact at σ_min(J) = 1.4e-4 and 3.7e-4, and reaches half strength
+at u ≈ 4e-6·∏‖J_i‖ (σ_min(J) ≈ 2e-6 and 3.5e-6); in float32 it is within 4e-2 of exact
+down to σ_min(J) ≈ 5e-6.
+``eps=0`` gives the exact (undamped) formula.
 """
 
 from __future__ import annotations
@@ -77,8 +85,9 @@ from . import linalg as la
 __all__ = [
     "BASIS_KINDS",
     "COFACTOR_METHODS",
-    "DELTA_MAX_VOLUME",
     "EPS_PROJECTOR",
+    "FADE_RATIO_MAX_VOLUME",
+    "SCALE_MAX_VOLUME",
     "basis",
     "basis_cofactor",
     "basis_max_volume",
@@ -101,15 +110,25 @@ of Z. For the cofactor basis ‖z‖² = det(J Jᵀ) = w² (squared Yoshikawa ma
 (just above the float32 rounding level of the cofactors) and deviates from the exact projector
 by about ε/w² (relative): 1e-8 at w = 0.1. Raise it to fade out earlier near singularities."""
 
-DELTA_MAX_VOLUME: float = 0.1
-"""Default δ of :func:`basis_max_volume` (the auto basis for r ≥ 2), in the units of a 6×6 minor
-of J (m³ when the six columns are revolute joints and the linear rows are in m/rad; m² per
-prismatic column). The rows are scaled by ``u/√(u² + δ²)`` (u: the largest |minor|), so Z is
-the scale-free partitioned basis wherever u ≫ δ (measured on panda_rail / panda_xyrail at
-σ_min(J) > 0.1: u ≥ 0.04) and fades with u below it. With :data:`EPS_PROJECTOR` the
-projector fades to half strength at u ≈ δ·√(ε/κ) ≈ 1e-5 (κ ~ 0.01: smallest over mean
-eigenvalue of M), as the r = 1 cofactor projector does at w ≈ 1e-5: above the float32 rounding
-level of the minors."""
+FADE_RATIO_MAX_VOLUME: float = 1e-2
+"""Default fade ratio a of :func:`basis_max_volume` (the auto basis for r ≥ 2), dimensionless:
+Z is exactly :data:`SCALE_MAX_VOLUME` times the unit-scale partitioned basis (no fade at all)
+wherever the chosen maximal minor u is at least a times Hadamard's bound ∏‖J_i‖ over the rows
+of J, and shrinks as ``1 − (1 − x²)³`` (x = u / (a·∏‖J_i‖)) below. The ratio u/∏‖J_i‖ does
+not depend on the task units. Over 3000 random postures each (MuJoCo terms) it is ≥ 0.0235
+(panda_rail, r = 2) and ≥ 0.0405 (panda_xyrail, r = 3) wherever σ_min(J) > 0.1; it is below
+0.01 only at σ_min(J) ≤ 0.028 (22 panda_rail postures; none of the panda_xyrail ones). With
+:data:`EPS_PROJECTOR` and :data:`SCALE_MAX_VOLUME` the projector fades to half strength at
+x ≈ (ε/(9K²κ))^¼ ≈ 1e-3 (κ ~ 0.01: smallest over mean eigenvalue of M; measured 4e-4), i.e.
+u ≈ 4e-6·∏‖J_i‖: above the float32 rounding level of the minors (about 1e-7 of the bound
+times a small factor), as the r = 1 cofactor projector fades at w ≈ 1e-5."""
+
+SCALE_MAX_VOLUME: float = 32.0
+"""Size K of :func:`basis_max_volume` where it does not fade: ``Z = K·Z_S`` (entries ≤ K,
+singular values in [K, K√(1 + m r)]). Projectors do not depend on the size of Z except
+through their absolute damping ε (in squared units of Z): with K = 32 (a power of two, so the
+scaling is exact in floating point) that damping moves P₃ by at most ε/(K²κ) ≈ 1e-11 relative
+at κ ~ 0.01, instead of ε/κ ≈ 1e-8 for the unit-scale Z_S (or an orthonormal basis)."""
 
 BASIS_KINDS: tuple[str, ...] = (
     "auto",
@@ -492,7 +511,41 @@ def _max_volume_tables(m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     return columns, place
 
 
-def basis_max_volume(J: jax.Array, delta: float = DELTA_MAX_VOLUME) -> jax.Array:
+def _elementary_symmetric(v: jax.Array, k: int) -> jax.Array:
+    """e_k(v₁, …, v_n) = Σ over k-subsets S of ∏_{j∈S} v_j (a polynomial: n·k multiply-adds)."""
+    e = [jnp.ones((), v.dtype)] + [jnp.zeros((), v.dtype)] * k
+    for j in range(v.shape[0]):
+        for i in range(min(k, j + 1), 0, -1):
+            e[i] = e[i] + v[j] * e[i - 1]
+    return e[k]
+
+
+def _max_volume_fade(d: jax.Array, J: jax.Array, ratio: float) -> jax.Array:
+    """Scalar c with ``Z = c·Z̄_S`` (``Z̄_S = d·Z_S``): ``c = f(x)/d``.
+
+    Two Hadamard bounds hold for EVERY maximal minor: ``d² ≤ h_r² = ∏_i ‖J_i‖²`` (rows i) and
+    ``d² ≤ h_c² = e_m(‖c_1‖², …, ‖c_n‖²)`` (columns c_j; e_m = Σ_S ∏_{j∈S} ‖c_j‖²). With
+    ``y = x² = d²·(1/h_r² + 1/h_c²)/a²`` (a = ratio) the minor counts as not small when it is
+    not small against either: h_r is blind to the row scales (task units, arm size), h_c to a
+    single large column. ``f = 1`` for y ≥ 1 (c = 1/d: Z is exactly Z_S) and
+    ``f = 1 − (1 − y)³`` below (C² at y = 1, ≈ 3y near 0), i.e. for y < 1
+    ``c = d·(3 − 3y + y²)·(1/h_r² + 1/h_c²)/a²``: finite, with finite derivatives, at every J.
+    A bound below the smallest normal number counts as 0 (then d = 0 up to underflow, and its
+    term is dropped: no 0·∞); the 1/d branch only sees a safe denominator.
+    """
+    m = J.shape[0]
+    tiny = jnp.finfo(J.dtype).tiny
+    h_r2 = jnp.prod(jnp.sum(J * J, axis=1))
+    h_c2 = _elementary_symmetric(jnp.sum(J * J, axis=0), m)
+    w = sum(jnp.where(h2 > tiny, 1 / jnp.where(h2 > tiny, h2, 1), 0) for h2 in (h_r2, h_c2))
+    w = w / jnp.asarray(ratio * ratio, J.dtype)
+    y = d * d * w
+    full = y >= 1
+    d_safe = jnp.where(full, d, jnp.ones_like(d))
+    return jnp.where(full, 1 / d_safe, d * (3 - 3 * y + y * y) * w)
+
+
+def basis_max_volume(J: jax.Array, fade_ratio: float = FADE_RATIO_MAX_VOLUME) -> jax.Array:
     """Partitioned basis on the column split of largest |det J_m|, scale-free (the "auto"
     basis for r ≥ 2).
 
@@ -506,23 +559,28 @@ def basis_max_volume(J: jax.Array, delta: float = DELTA_MAX_VOLUME) -> jax.Array
     it has no algorithmic singularities. J has full rank iff some maximal minor is nonzero
     (Cauchy–Binet: ``Σ_S d_S² = det(J Jᵀ)``), so u > 0 exactly where J has full rank.
 
-    Computed inverse-free as ``Z = Z̄_S / √(d_S² + δ²)`` with the scaled basis
-    ``Z̄_S = d_S·Z_S`` (= :func:`basis_partitioned_scaled` on that split: r cofactor vectors
-    of m×(m+1) sub-Jacobians, whose compact custom derivative is what reverse mode sees), so
-    ``Z = Z_S·d_S/√(d_S² + δ²)``: ±the unit-scale basis where u ≫ δ, shrinking to 0 with u near
-    a kinematic singularity (exactly 0 when all minors are 0). Z is a polynomial in J divided
-    by ``√(d_S² + δ²) ≥ δ``: finite, with finite derivatives, at every J (singular included).
+    Computed inverse-free from the scaled basis ``Z̄_S = d_S·Z_S`` (=
+    :func:`basis_partitioned_scaled` on that split: r cofactor vectors of m×(m+1)
+    sub-Jacobians, whose compact custom derivative is what reverse mode sees) as
+    ``Z = f(x)·Z_S`` with the fade f of the dimensionless minor ratio ``x = u / (a·h)``,
+    ``h = ∏_i ‖J_i‖`` (Hadamard's bound on every maximal minor, the scale of the others) and
+    ``a`` = ``fade_ratio``: f = 1 EXACTLY wherever ``u ≥ a·h`` (there Z is the unit-scale
+    basis Z_S itself and the projectors are exact up to their own ε damping), and
+    ``f = 1 − (1 − x²)³`` below (C², ≈ 3x² near a kinematic singularity, exactly 0 when all
+    minors are 0). Z is finite, with finite derivatives, at every J (singular included): see
+    :func:`_max_volume_fade`. Row scalings of J (task units) change neither the split nor x.
 
     The split is a pure function of J (argmax, ties to the first split in lexicographic
-    order), not hysteretic: it can switch between two steps of a rollout. Projectors do not
-    depend on the basis except through the ε fade, so a switch changes P₃ by at most the
-    fade, ~1e-9 relative at regular postures (module docstring), and derivatives are those of
-    the split in use.
+    order), not hysteretic: it can switch between two steps of a rollout. x depends on u only,
+    which is continuous across a switch, and projectors do not depend on the basis except
+    through the ε damping, so a switch changes P₃ by at most that, ~1e-9 relative at regular
+    postures (module docstring), and derivatives are those of the split in use.
 
     Args:
       J: task Jacobian, shape (m, n), n ≥ m.
-      delta: static δ > 0 in the units of an m×m minor of J (default
-        :data:`DELTA_MAX_VOLUME`): where the rows start to shrink.
+      fade_ratio: static a in (0, 1] (default :data:`FADE_RATIO_MAX_VOLUME`): the rows are
+        exactly the unit-scale basis where the chosen minor is at least a times Hadamard's
+        bound, and shrink below.
 
     Returns:
       Z of shape (r, n), dimensionless, ``J Zᵀ = 0``; (0, n) when r = 0.
@@ -530,8 +588,11 @@ def basis_max_volume(J: jax.Array, delta: float = DELTA_MAX_VOLUME) -> jax.Array
     m, n, r = _redundancy(J)
     if r == 0:
         return jnp.zeros((0, n), J.dtype)
-    if not delta > 0:
-        raise ValueError(f"delta must be > 0 (units of an m×m minor of J); got {delta!r}")
+    if not 0 < fade_ratio <= 1:
+        raise ValueError(
+            f"fade_ratio must be in (0, 1] (the chosen minor over Hadamard's bound); "
+            f"got {fade_ratio!r}"
+        )
     columns, place = _max_volume_tables(m, n)
     # the split: argmax over all maximal minors, outside any derivative (piecewise constant)
     k = jnp.argmax(jnp.abs(_maximal_minors(jax.lax.stop_gradient(J))))
@@ -540,8 +601,7 @@ def basis_max_volume(J: jax.Array, delta: float = DELTA_MAX_VOLUME) -> jax.Array
     cof = signs * jax.vmap(_minors_expansion)(subs)  # (r, m+1); cof[:, m] = det(J_S)
     cof = jnp.concatenate([cof, jnp.zeros((r, 1), J.dtype)], axis=1)
     Z_bar = jnp.take_along_axis(cof, jnp.asarray(place)[k], axis=1)  # (r, n)
-    u = cof[0, m]
-    return Z_bar * jax.lax.rsqrt(u * u + jnp.asarray(delta * delta, J.dtype))
+    return Z_bar * (SCALE_MAX_VOLUME * _max_volume_fade(cof[0, m], J, fade_ratio))
 
 
 def basis_orthonormal(J: jax.Array, method: str = "qr") -> jax.Array:

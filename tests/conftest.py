@@ -16,6 +16,7 @@ from pathlib import Path
 os.environ.setdefault("NSI_JAX_CPU_DEVICES", "1")
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
@@ -86,6 +87,19 @@ def random_states(robot: nsi_jax.Robot, count: int, seed: int = 0):
     q = rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), size=(count, robot.n))
     qd = rng.uniform(-1.0, 1.0, size=(count, robot.n))
     return q, qd
+
+
+def mj_J_M(robot: nsi_jax.Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flange Jacobian (6, n) and M (n, n) at q from MuJoCo's C API (float64)."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, robot.ee_site_id)
+    return np.vstack([jp, jr]), M
 
 
 @pytest.fixture(scope="session")

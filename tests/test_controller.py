@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import FIXTURES, ROBOT_IDS, get_robot, random_states
+from conftest import FIXTURES, ROBOT_IDS, get_robot, mj_J_M, random_states
 from jax.test_util import check_jvp, check_vjp
 
 import nsi_jax
@@ -503,19 +503,6 @@ R3_ID = "panda_xyrail"  # 9 DOF, r = 3
 @functools.cache
 def xyrail() -> nsi_jax.Robot:
     return nsi_jax.load_robot(str(FIXTURES / R3_ID))
-
-
-def mj_J_M(robot: nsi_jax.Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flange Jacobian (6, n) and M (n, n) at q from MuJoCo's C API (float64)."""
-    m = robot.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = q
-    mujoco.mj_forward(m, d)
-    M = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, M)
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    mujoco.mj_jacSite(m, d, jp, jr, robot.ee_site_id)
-    return np.vstack([jp, jr]), M
 
 
 def np_khatib(J, M):

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FIXTURES, mj_J_M, random_states
 from jax.test_util import check_grads
 
 
@@ -25,6 +26,7 @@ def _x64():
         yield
 
 
+import nsi_jax  # noqa: E402
 from nsi_jax import nullspace as ns  # noqa: E402
 
 KINDS = ("cofactor", "partitioned", "partitioned_scaled", "orthonormal", "auto")  # auto: max_volume
@@ -174,15 +176,33 @@ def best_split(J: np.ndarray) -> tuple[list[int], list[int], float]:
     return list(subsets[k]), [c for c in range(n) if c not in subsets[k]], float(dets[k])
 
 
+def minor_ratio(J: np.ndarray, ratio: float = ns.FADE_RATIO_MAX_VOLUME) -> float:
+    """x of basis_max_volume, numpy: x² = u²·(1/h_r² + 1/h_c²)/a², u the largest |maximal
+    minor|, h_r = ∏‖J_i‖ (rows), h_c² = Σ_S ∏_{j∈S} ‖c_j‖² (columns; every 6-subset S)."""
+    norms2 = np.sum(J * J, axis=0)
+    h_c2 = sum(np.prod(norms2[list(S)]) for S in itertools.combinations(range(J.shape[1]), 6))
+    h_r2 = np.prod(np.sum(J * J, axis=1))
+    return abs(best_split(J)[2]) * np.sqrt(1 / h_r2 + 1 / h_c2) / ratio
+
+
+def fade_expected(J: np.ndarray) -> float:
+    """The documented fade factor of basis_max_volume: 1 for x ≥ 1, 1 − (1 − x²)³ below."""
+    x = minor_ratio(J)
+    return 1.0 if x >= 1.0 else 1.0 - (1.0 - x * x) ** 3
+
+
 @pytest.mark.parametrize("n", [7, 8, 9])
 def test_max_volume_is_best_split(n):
     """basis_max_volume = the partitioned basis [−(J_S⁻¹ J_R)ᵀ, I] on the split of largest
-    |det J_S| (numpy, every split) times d/√(d² + δ²) (d = det J_S), to 1e-12 relative, for
-    columns scaled over four decades and a singular default J_m. The unit-scale basis has entries
-    ≤ 1 and singular values in [1, √(1 + 6r)] (maximal-volume property; 1e-12 rounding), and
-    the damped P₃ on it equals Khatib's to 1e-8 relative (the fade ε/κ ≤ 1e-9 for these
-    cond(M) ≲ 10 inertias: no scale-dependent fade)."""
+    |det J_S| (numpy, every split) times K·f(x) (:func:`fade_expected`), to 1e-12 relative, for
+    columns scaled over four decades and a singular default J_m. The unit-scale basis has
+    entries ≤ 1 and singular values in [1, √(1 + 6r)] (maximal-volume property; 1e-12
+    rounding). Where f = 1 the damped P₃ equals the undamped one to 1e-11 relative (the
+    damping ε/(K²κ) ≤ 1e-12 for these cond(M) ≲ 10 inertias) and Khatib's to 1e-8 (rounding:
+    cond(J) ~ 1e4; measured 2e-10). Such column scales make some of these J nearly singular
+    at the scale of their largest columns (σ_min/σ_max ~ 1e-4: f = 5e-5 at n = 7, seed 2)."""
     r = n - 6
+    unfaded = 0
     for seed in range(3):
         J, M = random_problem(n, seed=90 + seed)
         J = J * np.logspace(-2, 2, n)[np.random.default_rng(seed).permutation(n)]
@@ -190,19 +210,23 @@ def test_max_volume_is_best_split(n):
             # the default split's J_m is singular; the factor keeps the best split unique (with
             # an exact copy, swapping the two columns ties |det J_S| and rounding picks)
             J[:, n - r - 1] = 1.25 * J[:, 0]
-        S, R, u = best_split(J)
+        S, R, _ = best_split(J)
         Z_unit = np.zeros((r, n))
         Z_unit[:, S] = -np.linalg.solve(J[:, S], J[:, R]).T
         Z_unit[:, R] = np.eye(r)
-        g = u / np.sqrt(u * u + ns.DELTA_MAX_VOLUME**2)  # signed: Z̄ = det(J_S)·Z_unit
+        g = fade_expected(J)
         out = jit_all("auto" if n > 7 else "max_volume")(J, M)  # auto: shares the compile
         Z, P = np.asarray(out["Z"]), np.asarray(out["P"])
-        assert rel(Z, g * Z_unit) < 1e-12, seed
+        assert rel(Z, ns.SCALE_MAX_VOLUME * g * Z_unit) < 1e-12, seed
         assert np.abs(Z_unit).max() <= 1.0 + 1e-12
         sv = np.linalg.svd(Z_unit, compute_uv=False)
         assert sv.min() >= 1.0 - 1e-12 and sv.max() <= np.sqrt(1 + 6 * r) + 1e-12, sv
-        Pk = np.asarray(khatib(J, M))
-        assert np.linalg.norm(P - Pk) / np.linalg.norm(Pk) < 1e-8, seed
+        if g == 1.0:
+            unfaded += 1
+            Pk, P0 = np.asarray(khatib(J, M)), np.asarray(out["P0"])
+            assert np.linalg.norm(P - Pk) / np.linalg.norm(Pk) < 1e-8, seed
+            assert np.linalg.norm(P - P0) / np.linalg.norm(P0) < 1e-11, seed
+    assert unfaded >= 1  # measured: 1, 1 and 3 of the 3 for n = 7, 8, 9
 
 
 # ---- projectors -------------------------------------------------------------------------------
@@ -475,6 +499,146 @@ def test_max_volume_switch_is_invisible():
     assert worst < 1e-8
 
 
+# ---- r ≥ 2: exact away from singularities, on arm fixtures and at any task units ------------
+# J and M from MuJoCo's C API in float64 (no MJX compile); one small jit per shape.
+
+ARMS_R23 = ("panda_rail", "panda_xyrail")  # r = 2 (rail + Panda) and r = 3 (x-y gantry + Panda)
+
+
+@functools.cache
+def arm_terms(robot_id: str, count: int = 200, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked J (count, 6, n) and M (count, n, n) at random postures inside the limits."""
+    robot = nsi_jax.load_robot(str(FIXTURES / robot_id))
+    q, _ = random_states(robot, count, seed=seed)
+    Js, Ms = zip(*(mj_J_M(robot, qi) for qi in q), strict=True)
+    return np.stack(Js), np.stack(Ms)
+
+
+def exact_null_torque(J: np.ndarray, M: np.ndarray, tau0: np.ndarray) -> np.ndarray:
+    """The exact law M Zᵀ (Z M Zᵀ)⁻¹ Z τ₀, Z orthonormal from numpy's SVD (undamped)."""
+    Z = np.linalg.svd(J)[2][J.shape[0] :]
+    return M @ Z.T @ np.linalg.solve(Z @ M @ Z.T, Z @ tau0)
+
+
+project_auto = jax.jit(jax.vmap(lambda J, M, tau0: ns.project_dynamic(ns.basis(J), M, tau0)))
+
+
+@pytest.mark.parametrize("robot_id", ARMS_R23)
+def test_default_projection_exact_on_arms(robot_id):
+    """r = 2 and r = 3 arms, 200 random postures (not only near home): the default projected
+    torque P₃ τ₀ (auto basis, default ε) equals the exact law to 1e-8 relative wherever the
+    chosen minor is not small (x ≥ 1, no fade), and at every posture here. Measured max
+    4.8e-12 (panda_rail) and 9.3e-12 (panda_xyrail): the ε damping at the basis size K
+    (ε/(K²κ), κ ≥ 0.007); the earlier absolute fade u/√(u² + 0.1²) gave 1.6e-7 and 1.4e-7."""
+    Js, Ms = arm_terms(robot_id)
+    tau0 = np.random.default_rng(5).normal(size=Js.shape[:1] + Js.shape[2:]) * 10.0  # N m
+    out = np.asarray(project_auto(Js, Ms, tau0))
+    errs, faded = [], []
+    for J, M, t0, o in zip(Js, Ms, tau0, out, strict=True):
+        ref = exact_null_torque(J, M, t0)
+        errs.append(np.linalg.norm(o - ref) / np.linalg.norm(ref))
+        if fade_expected(J) < 1.0:
+            faded.append(np.linalg.svd(J, compute_uv=False)[-1])
+    worst = max(errs)
+    print(
+        f"\n{robot_id}: P τ₀ vs exact, max {worst:.2e} over {len(errs)} postures; "
+        f"{len(faded)} in the fade zone (σ_min(J) ≤ {max(faded, default=0.0):.3f})"
+    )
+    assert worst < 1e-8, worst
+    assert len(faded) <= 2, faded  # the fade zone is rare at random postures (measured 1, 0)
+
+
+@pytest.mark.parametrize("n", [8, 9])
+def test_max_volume_independent_of_task_units(n):
+    """Scaling the task rows of J (units: m ↔ mm, rad ↔ mrad) does not change its null space,
+    hence not P₃; the auto basis is unchanged too (its split and its minor ratio do not see
+    row scales: 1e-12 relative) and the damped P₃ stays within 1e-10 of Khatib's for rows
+    scaled 1e-3..1e3. An absolute fade on the minor shrank Z with the units instead (at
+    linear rows × 1e-3 it faded P₃ to about 0)."""
+    robot_id = {8: "panda_rail", 9: "panda_xyrail"}[n]
+    Js, Ms = arm_terms(robot_id)
+    J, M = Js[0], Ms[0]
+    Z = np.asarray(jit_all("auto")(J, M)["Z"])
+    for scales in ((1e-3,) * 3 + (1.0,) * 3, (1e3,) * 3 + (1.0,) * 3, (1.0,) * 3 + (1e-3,) * 3):
+        Js_ = np.asarray(scales)[:, None] * J
+        out = jit_all("auto")(Js_, M)
+        assert rel(out["Z"], Z) < 1e-12, scales
+        P, Pk = np.asarray(out["P"]), np.asarray(khatib(J, M))
+        assert np.linalg.norm(P - Pk) / np.linalg.norm(Pk) < 1e-10, scales
+
+
+def test_max_volume_fade_shape():
+    """Along J(t) = J₅ + t·u₆ v₆ᵀ (J₅: a panda_rail J with σ_min set to 0 in its SVD, so
+    σ_min(J(t)) = t) the auto basis is K·f(x)·Z_S (f of :func:`fade_expected`; 1e-8
+    relative, rounding near the singularity): exactly K·Z_S while x ≥ 1, then shrinking
+    monotonically to 0 at t = 0 (rounding level: J₅ is rank 5 only up to rounding).
+    P₃ equals Khatib's to 1e-8 down to σ_min = 1e-3 (measured 7e-12 at 1.4e-3: the fade
+    starts at σ_min ≈ 4.5e-3 and is ~x⁴ in ρ), and P₃, P₃ τ₀ and jax.grad of w·P₃ τ₀ wrt J
+    and M are finite everywhere on the path and at J = 0 (P = 0 there)."""
+    Js, Ms = arm_terms("panda_rail")
+    J, M = Js[5], Ms[5]
+    U, S, Vh = np.linalg.svd(J)
+    J5 = U[:, :5] @ np.diag(S[:5]) @ Vh[:5]
+    dJ = np.outer(U[:, 5], Vh[5])
+    tau0 = np.random.default_rng(6).normal(size=8)
+    w = np.random.default_rng(7).normal(size=8)
+
+    def f(J, M):
+        return jnp.dot(w, ns.project_dynamic(ns.basis(J), M, tau0))
+
+    fg = jax.jit(lambda J, M: (f(J, M), jax.grad(f, argnums=(0, 1))(J, M)))
+    fades = []
+    for t in np.concatenate([np.logspace(-1, -6, 11), [0.0]]):
+        Jt = J5 + t * dJ
+        out = jit_all("auto")(Jt, M)
+        val, grads = fg(Jt, M)
+        for leaf in (out["Z"], out["P"], val, *grads):
+            assert np.all(np.isfinite(np.asarray(leaf))), t
+        g = fade_expected(Jt)
+        fades.append(g)
+        if t >= 1e-5:  # closer, the numpy reference loses digits (cond(J_S) ~ 1/t)
+            S_, R_, _ = best_split(Jt)
+            Z_unit = np.zeros((2, 8))
+            Z_unit[:, S_] = -np.linalg.solve(Jt[:, S_], Jt[:, R_]).T
+            Z_unit[:, R_] = np.eye(2)
+            assert rel(out["Z"], ns.SCALE_MAX_VOLUME * g * Z_unit) < 1e-8, t
+        elif t == 0.0:  # rank 5 up to rounding: minors ~1e-17, so Z ~ 1e-27 and P ~ 0
+            assert np.abs(out["Z"]).max() < 1e-20 and np.abs(out["P"]).max() < 1e-12
+        if t >= 1e-3:
+            Pk = np.asarray(khatib(Jt, M))
+            err = np.linalg.norm(np.asarray(out["P"]) - Pk) / np.linalg.norm(Pk)
+            assert err < 1e-8, (t, err)
+    assert fades[0] == 1.0 and fades[-2] < 1e-3 and fades[-1] < 1e-20, fades
+    assert all(a >= b for a, b in itertools.pairwise(fades)), fades
+    zero = fg(np.zeros((6, 8)), M)
+    for leaf in jax.tree.leaves(zero):
+        assert np.all(np.isfinite(np.asarray(leaf))) and not np.any(np.asarray(leaf))
+
+
+@pytest.mark.parametrize("x", [0.5, 2.0])
+def test_max_volume_check_grads(x):
+    """P₃ τ₀ on the auto basis (r = 2) against central differences (jax.test_util tolerances
+    for float64, step 1e-6: at σ_min(J) ~ 2e-3 the default 1e-4 leaves a truncation error
+    ~(1e-4/2e-3)² ≈ 2e-3), fwd and rev, orders 1 and 2 (f is C² at x = 1), inside the fade
+    zone (x = 0.5) and outside it (x = 2): J = J₅ + σ u₆ v₆ᵀ with σ chosen for that x."""
+    Js, Ms = arm_terms("panda_rail")
+    J, M = Js[5], Ms[5]
+    U, S, Vh = np.linalg.svd(J)
+    dJ = np.outer(U[:, 5], Vh[5])
+    J5 = J - S[5] * dJ
+    # x is linear in σ near the singularity to ~1e-3 here; scale σ so that x hits the target
+    x1 = minor_ratio(J5 + 1e-3 * dJ)
+    Jx = J5 + (1e-3 * x / x1) * dJ
+    tau0 = np.random.default_rng(8).normal(size=8)
+    check_grads(
+        jax.jit(lambda J, M: ns.project_dynamic(ns.basis(J), M, tau0)),
+        (Jx, M),
+        order=2,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+    )
+
+
 def test_errors():
     J8 = np.zeros((6, 8))
     with pytest.raises(ValueError, match="exactly one redundant"):
@@ -485,8 +649,9 @@ def test_errors():
         ns.basis_partitioned(J8, cols=(1, 1))
     with pytest.raises(ValueError, match="distinct column indices"):
         ns.basis_partitioned_scaled(J8, cols=(3,))
-    with pytest.raises(ValueError, match="delta must be > 0"):
-        ns.basis_max_volume(J8, delta=0.0)
+    for ratio in (0.0, 1.5):
+        with pytest.raises(ValueError, match="fade_ratio must be in"):
+            ns.basis_max_volume(J8, fade_ratio=ratio)
     with pytest.raises(ValueError, match="unbatched"):
         ns.basis(np.zeros((2, 6, 7)))
     with pytest.raises(ValueError, match="fewer columns"):
