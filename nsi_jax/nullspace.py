@@ -21,12 +21,13 @@ Bases ``Z`` have shape ``(r, n)``; their rows span the right null space of the t
   the split of largest |det J_m| among all C(n, m) (computed from the maximal minors, no
   LAPACK), at a fixed size K = :data:`SCALE_MAX_VOLUME`: entries ≤ K, singular values in
   [K, K√(1 + m r)] at every full-rank J, whatever the column scales. It fades (shrinks to 0)
-  only where the chosen minor u is small against Hadamard's bound ∏‖J_i‖ (the rows of J):
-  below :data:`FADE_RATIO_MAX_VOLUME` times it; above, the fade factor is exactly 1. The
-  split is a pure function of J (no hysteresis: P does not depend on it beyond the ε damping,
-  ~1e-12). Some switch is unavoidable: for r = 2, n = 8 not even one continuous nonvanishing
-  null vector exists on all full-rank J (it would be a section of the circle bundle
-  SO(8) → SO(8)/SO(2), but π₁(SO(8)) = Z/2 has no Z factor).
+  only where the chosen minor u is small against the Hadamard bounds of J (products of its
+  row norms, and of its column norms): below :data:`FADE_RATIO_MAX_VOLUME` times them;
+  above, the fade factor is exactly 1. The split is a pure function of J (no hysteresis: P
+  does not depend on it beyond the ε damping, ~1e-12). Some switch is unavoidable: for r = 2,
+  n = 8 not even one continuous nonvanishing null vector exists on all full-rank J (it would
+  be a section of the circle bundle SO(8) → SO(8)/SO(2), but π₁(SO(8)) = Z/2 has no Z
+  factor).
 * :func:`basis_orthonormal`: orthonormal rows (QR or SVD of ``Jᵀ``), the test oracle.
 
 Projectors ``(n, n)``:
@@ -57,16 +58,17 @@ orthonormal basis (ρ = O(1)): ≤ 2e-10. For r ≥ 2, in the eigenbasis y_i of 
 null-space direction fades on its own. With the max-volume basis (σ_min(Z) ≥ K f, f the
 fade factor of :func:`basis_max_volume`) ρ_min ≥ κ·K²·f² (κ = λ_min(M)/(tr(M)/n)), so the
 relative distance from the exact projector is ≲ ε/(κK²) ≈ 1e-11 wherever f = 1, i.e. wherever
-u ≥ a·∏‖J_i‖ (a = :data:`FADE_RATIO_MAX_VOLUME`), a bound that no scale of J enters.
+the minor ratio x ≥ 1 (see :data:`FADE_RATIO_MAX_VOLUME`), a bound that no scale of J enters.
 Measured in float64 with the defaults, the controller's P₃ τ₀ vs the exact law (orthonormal
 basis from an SVD, undamped) at 200 random postures (MuJoCo terms): panda_rail (r = 2,
 κ ≥ 0.013) max 4.8e-12, panda_xyrail (r = 3, κ ≥ 0.007) max 9.3e-12 (all 200 postures; the
 orthonormal basis with the same ε: 7.5e-9 and 9.5e-9; the earlier absolute fade
-u/√(u² + 0.1²) of unit size: 1.6e-7 and 1.4e-7). Along a straight path into a rank-5 J the
-fade starts (u = a·∏‖J_i‖) at σ_min(J) ≈ 4.5e-3 (panda_rail) and 8.4e-3 (panda_xyrail), P₃
-is still within 5e-8 of exact at σ_min(J) = 1.4e-4 and 3.7e-4, and reaches half strength
-at u ≈ 4e-6·∏‖J_i‖ (σ_min(J) ≈ 2e-6 and 3.5e-6); in float32 it is within 4e-2 of exact
-down to σ_min(J) ≈ 5e-6.
+u/√(u² + 0.1²) of unit size: 1.6e-7 and 1.4e-7). Along a straight path from a random posture
+into a rank-5 J (σ_min(J) → 0, the other singular values fixed) the fade starts (x = 1) at
+σ_min(J) ≈ 4.5e-3 (panda_rail) and 8.1e-3 (panda_xyrail), P₃ is still within 5e-8 of exact
+at σ_min(J) = 1.4e-4 and 3.7e-4, and reaches half strength at x ≈ 4e-4 and 5e-4 (σ_min(J) ≈
+1.7e-6 and 4e-6); float32 adds at most 3e-3 to the distance from exact along the path
+(≤ 1e-4 above σ_min(J) = 1.4e-4).
 ``eps=0`` gives the exact (undamped) formula.
 """
 
@@ -113,15 +115,17 @@ by about ε/w² (relative): 1e-8 at w = 0.1. Raise it to fade out earlier near s
 FADE_RATIO_MAX_VOLUME: float = 1e-2
 """Default fade ratio a of :func:`basis_max_volume` (the auto basis for r ≥ 2), dimensionless:
 Z is exactly :data:`SCALE_MAX_VOLUME` times the unit-scale partitioned basis (no fade at all)
-wherever the chosen maximal minor u is at least a times Hadamard's bound ∏‖J_i‖ over the rows
-of J, and shrinks as ``1 − (1 − x²)³`` (x = u / (a·∏‖J_i‖)) below. The ratio u/∏‖J_i‖ does
-not depend on the task units. Over 3000 random postures each (MuJoCo terms) it is ≥ 0.0235
-(panda_rail, r = 2) and ≥ 0.0405 (panda_xyrail, r = 3) wherever σ_min(J) > 0.1; it is below
-0.01 only at σ_min(J) ≤ 0.028 (22 panda_rail postures; none of the panda_xyrail ones). With
-:data:`EPS_PROJECTOR` and :data:`SCALE_MAX_VOLUME` the projector fades to half strength at
-x ≈ (ε/(9K²κ))^¼ ≈ 1e-3 (κ ~ 0.01: smallest over mean eigenvalue of M; measured 4e-4), i.e.
-u ≈ 4e-6·∏‖J_i‖: above the float32 rounding level of the minors (about 1e-7 of the bound
-times a small factor), as the r = 1 cofactor projector fades at w ≈ 1e-5."""
+wherever the minor ratio ``x = (u/a)·√(1/h_r² + 1/h_c²)`` is ≥ 1, and shrinks as
+``1 − (1 − x²)³`` below; u is the chosen (largest) |maximal minor| and h_r = ∏_i ‖J_i‖ (rows),
+h_c² = Σ_S ∏_{j∈S} ‖c_j‖² (columns c_j) are Hadamard bounds of every maximal minor, so
+x ≥ 1 when u is at least a of either. u/h_r does not depend on the task units or the arm's
+size, u/h_c not on one large column. Over 3000 random postures each (MuJoCo terms) a·x is
+≥ 0.0238 (panda_rail, r = 2) and ≥ 0.0416 (panda_xyrail, r = 3) wherever σ_min(J) > 0.1;
+x < 1 only at σ_min(J) ≤ 0.028 (22 panda_rail postures; none of the panda_xyrail ones). With
+:data:`EPS_PROJECTOR` the projector fades to half strength at x ≈ (ε/(9K²κ))^¼ ≈ 1e-3 (κ ~
+0.01: smallest over mean eigenvalue of M; measured 4e-4..5e-4), i.e. u ≈ 4e-6 of the bound:
+above the float32 rounding level of the minors (about 1e-7 of it times a small factor), as
+the r = 1 cofactor projector fades at w ≈ 1e-5."""
 
 SCALE_MAX_VOLUME: float = 32.0
 """Size K of :func:`basis_max_volume` where it does not fade: ``Z = K·Z_S`` (entries ≤ K,
@@ -527,7 +531,7 @@ def _max_volume_fade(d: jax.Array, J: jax.Array, ratio: float) -> jax.Array:
     ``d² ≤ h_c² = e_m(‖c_1‖², …, ‖c_n‖²)`` (columns c_j; e_m = Σ_S ∏_{j∈S} ‖c_j‖²). With
     ``y = x² = d²·(1/h_r² + 1/h_c²)/a²`` (a = ratio) the minor counts as not small when it is
     not small against either: h_r is blind to the row scales (task units, arm size), h_c to a
-    single large column. ``f = 1`` for y ≥ 1 (c = 1/d: Z is exactly Z_S) and
+    single large column. ``f = 1`` for y ≥ 1 (c = 1/d: Z̄_S·c is exactly Z_S) and
     ``f = 1 − (1 − y)³`` below (C² at y = 1, ≈ 3y near 0), i.e. for y < 1
     ``c = d·(3 − 3y + y²)·(1/h_r² + 1/h_c²)/a²``: finite, with finite derivatives, at every J.
     A bound below the smallest normal number counts as 0 (then d = 0 up to underflow, and its
@@ -562,25 +566,27 @@ def basis_max_volume(J: jax.Array, fade_ratio: float = FADE_RATIO_MAX_VOLUME) ->
     Computed inverse-free from the scaled basis ``Z̄_S = d_S·Z_S`` (=
     :func:`basis_partitioned_scaled` on that split: r cofactor vectors of m×(m+1)
     sub-Jacobians, whose compact custom derivative is what reverse mode sees) as
-    ``Z = f(x)·Z_S`` with the fade f of the dimensionless minor ratio ``x = u / (a·h)``,
-    ``h = ∏_i ‖J_i‖`` (Hadamard's bound on every maximal minor, the scale of the others) and
-    ``a`` = ``fade_ratio``: f = 1 EXACTLY wherever ``u ≥ a·h`` (there Z is the unit-scale
-    basis Z_S itself and the projectors are exact up to their own ε damping), and
+    ``Z = K·f(x)·Z_S`` (K = :data:`SCALE_MAX_VOLUME`) with the fade f of the dimensionless
+    minor ratio x of u against the Hadamard bounds of J (:data:`FADE_RATIO_MAX_VOLUME`, a =
+    ``fade_ratio``: the scale of the other minors): f = 1 EXACTLY wherever x ≥ 1 (there Z is
+    K·Z_S itself and the projectors are exact up to their own ε damping), and
     ``f = 1 − (1 − x²)³`` below (C², ≈ 3x² near a kinematic singularity, exactly 0 when all
     minors are 0). Z is finite, with finite derivatives, at every J (singular included): see
-    :func:`_max_volume_fade`. Row scalings of J (task units) change neither the split nor x.
+    :func:`_max_volume_fade`. Where the row bound decides, scaling the task rows of J (units)
+    changes neither the split nor f.
 
     The split is a pure function of J (argmax, ties to the first split in lexicographic
-    order), not hysteretic: it can switch between two steps of a rollout. x depends on u only,
-    which is continuous across a switch, and projectors do not depend on the basis except
-    through the ε damping, so a switch changes P₃ by at most that, ~1e-9 relative at regular
-    postures (module docstring), and derivatives are those of the split in use.
+    order), not hysteretic: it can switch between two steps of a rollout. x depends on u (and
+    the bounds, which do not depend on the split), continuous across a switch, and projectors
+    do not depend on the basis except through the ε damping, so a switch changes P₃ by at most
+    that, ~1e-11 relative at regular postures (module docstring), and derivatives are those of
+    the split in use.
 
     Args:
       J: task Jacobian, shape (m, n), n ≥ m.
       fade_ratio: static a in (0, 1] (default :data:`FADE_RATIO_MAX_VOLUME`): the rows are
-        exactly the unit-scale basis where the chosen minor is at least a times Hadamard's
-        bound, and shrink below.
+        exactly K times the unit-scale basis where the chosen minor is at least a times one
+        of the Hadamard bounds of J, and shrink below.
 
     Returns:
       Z of shape (r, n), dimensionless, ``J Zᵀ = 0``; (0, n) when r = 0.
@@ -590,7 +596,7 @@ def basis_max_volume(J: jax.Array, fade_ratio: float = FADE_RATIO_MAX_VOLUME) ->
         return jnp.zeros((0, n), J.dtype)
     if not 0 < fade_ratio <= 1:
         raise ValueError(
-            f"fade_ratio must be in (0, 1] (the chosen minor over Hadamard's bound); "
+            f"fade_ratio must be in (0, 1] (the chosen minor over the Hadamard bounds); "
             f"got {fade_ratio!r}"
         )
     columns, place = _max_volume_tables(m, n)
