@@ -524,6 +524,13 @@ def _elementary_symmetric(v: jax.Array, k: int) -> jax.Array:
     return e[k]
 
 
+def _power_of_two_scale(J: jax.Array) -> jax.Array:
+    """2^e with max|J| = f·2^e, f ∈ [0.5, 1) (1 for J = 0), outside any derivative."""
+    amax = jax.lax.stop_gradient(jnp.max(jnp.abs(J)))
+    _, e = jnp.frexp(amax)
+    return jnp.where(amax > 0, jnp.ldexp(jnp.ones((), J.dtype), e), jnp.ones((), J.dtype))
+
+
 def _max_volume_fade(d: jax.Array, J: jax.Array, ratio: float) -> jax.Array:
     """Scalar c with ``Z = c·Z̄_S`` (``Z̄_S = d·Z_S``): ``c = f(x)/d``.
 
@@ -534,11 +541,14 @@ def _max_volume_fade(d: jax.Array, J: jax.Array, ratio: float) -> jax.Array:
     single large column. ``f = 1`` for y ≥ 1 (c = 1/d: Z̄_S·c is exactly Z_S) and
     ``f = 1 − (1 − y)³`` below (C² at y = 1, ≈ 3y near 0), i.e. for y < 1
     ``c = d·(3 − 3y + y²)·(1/h_r² + 1/h_c²)/a²``: finite, with finite derivatives, at every J.
-    A bound below the smallest normal number counts as 0 (then d = 0 up to underflow, and its
-    term is dropped: no 0·∞); the 1/d branch only sees a safe denominator.
+    J is expected with its largest entry near 1 (:func:`basis_max_volume` scales it so). A
+    bound below √(smallest normal number) (1e-19 in float32: a row of J below ~1e-9 of its
+    largest entry, zero at that precision) counts as 0 and its term is dropped, so that
+    1/h² and its derivative −1/h⁴ stay finite (no 0·∞); the 1/d branch only sees a safe
+    denominator.
     """
     m = J.shape[0]
-    tiny = jnp.finfo(J.dtype).tiny
+    tiny = jnp.sqrt(jnp.finfo(J.dtype).tiny)
     h_r2 = jnp.prod(jnp.sum(J * J, axis=1))
     h_c2 = _elementary_symmetric(jnp.sum(J * J, axis=0), m)
     w = sum(jnp.where(h2 > tiny, 1 / jnp.where(h2 > tiny, h2, 1), 0) for h2 in (h_r2, h_c2))
@@ -599,6 +609,10 @@ def basis_max_volume(J: jax.Array, fade_ratio: float = FADE_RATIO_MAX_VOLUME) ->
             f"fade_ratio must be in (0, 1] (the chosen minor over the Hadamard bounds); "
             f"got {fade_ratio!r}"
         )
+    # Z does not change under J → J/s for any s > 0 (neither Z_S nor x do): divide by the power
+    # of two at the largest |entry| (exact in floating point; a constant for the derivative,
+    # which is then exact too), so that minors and bounds neither overflow nor underflow
+    J = J / _power_of_two_scale(J)
     columns, place = _max_volume_tables(m, n)
     # the split: argmax over all maximal minors, outside any derivative (piecewise constant)
     k = jnp.argmax(jnp.abs(_maximal_minors(jax.lax.stop_gradient(J))))

@@ -553,18 +553,54 @@ def test_max_volume_independent_of_task_units(n):
     """Scaling the task rows of J (units: m ↔ mm, rad ↔ mrad) does not change its null space,
     hence not P₃; the auto basis is unchanged too (its split and its minor ratio do not see
     row scales: 1e-12 relative) and the damped P₃ stays within 1e-10 of Khatib's for rows
-    scaled 1e-3..1e3. An absolute fade on the minor shrank Z with the units instead (at
-    linear rows × 1e-3 it faded P₃ to about 0)."""
+    scaled 1e-3..1e3, and for all of J scaled by 1e-20..1e15 (no overflow or underflow of the
+    minors: the basis works on J over a power of two). An absolute fade on the minor shrank Z
+    with the units instead (at linear rows × 1e-3 it faded P₃ to about 0)."""
     robot_id = {8: "panda_rail", 9: "panda_xyrail"}[n]
     Js, Ms = arm_terms(robot_id)
     J, M = Js[0], Ms[0]
     Z = np.asarray(jit_all("auto")(J, M)["Z"])
-    for scales in ((1e-3,) * 3 + (1.0,) * 3, (1e3,) * 3 + (1.0,) * 3, (1.0,) * 3 + (1e-3,) * 3):
+    row_scales = [(1e-3,) * 3 + (1.0,) * 3, (1e3,) * 3 + (1.0,) * 3, (1.0,) * 3 + (1e-3,) * 3]
+    for scales in [*row_scales, (1e-20,) * 6, (1e15,) * 6]:
         Js_ = np.asarray(scales)[:, None] * J
         out = jit_all("auto")(Js_, M)
         assert rel(out["Z"], Z) < 1e-12, scales
         P, Pk = np.asarray(out["P"]), np.asarray(khatib(J, M))
         assert np.linalg.norm(P - Pk) / np.linalg.norm(Pk) < 1e-10, scales
+
+
+def test_max_volume_finite_float32():
+    """float32 (the episode engine's precision), r = 2 and r = 3: P₃ τ₀ and jax.grad of a
+    scalar of it wrt J and M are finite where a row of J is near zero (1e-5..1e-40 of the
+    others: below ~1e-9 the row is zero at float32 precision and the basis fades), for J = 0
+    and for J scaled by 1e-30..1e30 (where minors, their squares and the Hadamard bounds
+    would overflow or underflow without the power-of-two normalization); P₃ τ₀ of the scaled
+    J is that of J to 1e-5 relative (float32 rounding; P₃ does not depend on the scale)."""
+    rng = np.random.default_rng(9)
+    for n in (8, 9):
+        Jr, M = random_problem(n, seed=130 + n)
+        tau0, w = rng.normal(size=(2, n)).astype(np.float32)
+        cases = []
+        for eps in (1e-5, 1e-9, 1e-12, 1e-20, 1e-40):
+            J = Jr.copy()
+            J[3] *= eps
+            cases.append(J)
+        scaled = [Jr * sc for sc in (1e-30, 1e-12, 1.0, 1e12, 1e30)]
+        Js = np.stack([*cases, np.zeros((6, n)), *scaled]).astype(np.float32)
+
+        def f(J, M, tau0=tau0, w=w):
+            return jnp.dot(w, ns.project_dynamic(ns.basis(J), M, tau0))
+
+        val, grads = jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1)), (0, None)))(
+            jnp.asarray(Js), jnp.asarray(M, jnp.float32)
+        )
+        for leaf in (val, *grads):
+            assert leaf.dtype == jnp.float32
+            assert np.all(np.isfinite(np.asarray(leaf))), n
+        val = np.asarray(val)
+        ref = val[len(cases) + 3]  # scale 1
+        np.testing.assert_allclose(val[len(cases) + 1 :], ref, rtol=1e-5, err_msg=str(n))
+        assert val[len(cases)] == 0.0  # J = 0: P = 0
 
 
 def test_max_volume_fade_shape():
