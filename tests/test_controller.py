@@ -471,9 +471,10 @@ def test_projector_default_eps(robot_id):
 
 def test_default_projector_regular_postures_r2():
     """r = 2 (panda_rail): where J is far from singular (σ_min(J) > 0.1) the controller's
-    default projector (auto = max-volume basis) equals Khatib's up to the ε fade of a
-    well-scaled basis (the orthonormal one stays within 5e-9 at all 100 states; the old
-    default, partitioned_scaled, was 81 % off at some); 1e-6 is generous."""
+    default projector (auto = max-volume basis) equals Khatib's to 1e-8 (exact: no fade
+    there, and the ε damping on a basis of size 32 is ~1e-12; measured max 3.2e-12; the
+    orthonormal basis with the same ε stays within 5e-9; the old default, partitioned_scaled,
+    was 81 % off at some)."""
     ev = evaluate("panda_rail")
     out, t = ev["out"], ev["out"]["terms"]
     bad = []
@@ -481,7 +482,7 @@ def test_default_projector_regular_postures_r2():
         J, PK = t.J[i], out["P_khatib"][i]
         s_min = np.linalg.svd(J, compute_uv=False)[-1]
         err = fro(out["P_ctrl_default"][i] - PK) / fro(PK)
-        if s_min > 0.1 and err > 1e-6:
+        if s_min > 0.1 and err > 1e-8:
             bad.append(
                 (
                     i,
@@ -557,9 +558,10 @@ def default_null(Js, Ms, seed=0):
 
 def test_default_projector_regular_postures_r3():
     """r = 3 (panda_xyrail, 9 DOF): at 100 random postures, wherever σ_min(J) > 0.1, the
-    controller's default P equals Khatib's (explicit numpy inverses) within 1e-6 relative
+    controller's default P equals Khatib's (explicit numpy inverses) within 1e-8 relative
     (Frobenius), and P τ₀ = P·τ₀ (1e-12: the same formula without forming P). Expected:
-    the ε fade ε/κ ~ 1e-8 at most (κ: smallest over mean eigenvalue of M, ~0.008 here)."""
+    the ε damping ε/(K²κ) ~ 1e-11 at most (K = 32 the basis size, κ: smallest over mean
+    eigenvalue of M, ~0.008 here); measured max 4.6e-12."""
     robot = xyrail()
     q, _ = random_states(robot, N_ID, seed=11)
     Js, Ms = map(np.stack, zip(*(mj_J_M(robot, qi) for qi in q), strict=True))
@@ -573,7 +575,7 @@ def test_default_projector_regular_postures_r3():
         if s_min > 0.1:
             checked += 1
             errs.append(err)
-            assert err < 1e-6, (i, err, s_min)
+            assert err < 1e-8, (i, err, s_min)
     print(f"\nr = 3: P vs Khatib at {checked} postures with σ_min > 0.1: max {max(errs):.1e}")
     assert checked >= 50  # the random postures are mostly regular (measured: 96 of 100)
 
@@ -604,8 +606,8 @@ def test_default_projector_finite_at_singular(robot_id):
     robot = xyrail() if robot_id == R3_ID else get_robot(robot_id)
     n = robot.n
     # a generic posture: at q0 (symmetric) several maximal minors tie, so the max-volume
-    # split can differ between J ± h ΔJ, and the ε fade (~1e-10 relative) differs between
-    # the two bases: a jump that a central difference with h = 1e-6 magnifies to ~1e-4.
+    # split can differ between J ± h ΔJ, and the ε damping (~1e-12 relative) differs between
+    # the two bases: a jump that a central difference with h = 1e-6 magnifies to ~1e-6.
     J_reg, M = mj_J_M(robot, random_states(robot, 1, seed=5)[0][0])
     cases = singular_jacobians(n, J_reg)
     names = list(cases)
