@@ -512,6 +512,19 @@ def main(argv: Sequence[str] | None = None, extend=None) -> int:
     except KeyboardInterrupt:
         print("nsi-jax: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        from nsi_jax import distributed
+
+        if not distributed.started():
+            raise
+        # several processes: a collective that lost its peer waits for the coordination
+        # service's verdict (the supervising parent then names the peer); anything else is
+        # shown, and the process leaves at once (exit_now) so the others notice
+        distributed.wait_if_peer_lost(e)
+        import traceback
+
+        traceback.print_exc()
+        return 1
     finally:
         robot_cli.CLI_OPTIONS = {}
 
@@ -524,8 +537,11 @@ def exit_now(code: int) -> None:
     freeing every module's objects, about 0.4 s on a 2-core machine (measured: a process that
     imports jax and runs one op took 3.21 s with it, 2.67 s without). This drains jax's pending
     effects, flushes the logging handlers and both output streams, and leaves with
-    ``os._exit``. A process that joined ``jax.distributed`` exits normally instead (jax shuts
-    the distributed client down at exit). The console script and ``python -m`` use it;
+    ``os._exit``. A process that joined ``jax.distributed`` and succeeded exits normally
+    instead (jax shuts the distributed client down at exit, waiting for every process); one
+    that failed leaves at once, so the others see it gone within the heartbeat time-out
+    (:mod:`nsi_jax.distributed`) instead of waiting at jax's shutdown barrier. The console
+    script and ``python -m`` use it;
     ``main()`` itself returns as before (tests call it in-process).
     """
     import logging
@@ -535,8 +551,8 @@ def exit_now(code: int) -> None:
     if "jax" in sys.modules:
         from jax._src import distributed as jax_distributed
 
-        if jax_distributed.global_state.client is not None:
-            sys.exit(code)
+        if jax_distributed.global_state.client is not None and code == 0:
+            sys.exit(code)  # every process reached the end: jax's shutdown barrier passes
         if _xla.backend_initialized():
             import jax
 

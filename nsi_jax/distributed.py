@@ -15,6 +15,15 @@ CPU clusters use Gloo collectives (``jax_cpu_collectives_implementation = "gloo"
 coordinator whose peers do not all join, fails with one :class:`DistributedError` line within
 ``timeout_s`` instead of JAX's abort after its own deadline.
 
+A peer that dies fails the others fast (:func:`setup`): JAX's coordination service notices a
+process that stopped sending heartbeats within :data:`HEARTBEAT_TIMEOUT_S` (a coordinator that
+is gone: at once) and aborts every other process from a C++ thread (SIGABRT, a stack trace,
+nothing Python can catch). So the command line runs its work in a child process and stays its
+parent: it hides JAX's fatal log, and says in one line which process stopped answering and what
+this one was doing (:func:`doing`, recorded by the engine per chunk and the tuner per step),
+with exit status 2. Barriers wait at most a time that scales with the work between them
+(:func:`barrier_timeout_s`), not half an hour.
+
 Command line (``nsi-jax simulate|tune``, :func:`add_cli_args`): ``--coordinator HOST:PORT
 --num-processes N --process-id I`` on every process, or ``--coordinator auto`` to let
 ``jax.distributed.initialize`` detect a cluster (Slurm, Open MPI, Kubernetes, Cloud TPU).
@@ -23,17 +32,30 @@ Command line (``nsi-jax simulate|tune``, :func:`add_cli_args`): ``--coordinator 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import os
+import re
 import threading
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, DistributedError
 
 DEFAULT_TIMEOUT_S = 60.0
-BARRIER_TIMEOUT_S = 1800.0  # how long a process waits for the others' compiles [s]
+# a process silent this long is dead for JAX's coordination service, which then stops every
+# other process (the heartbeats come from a C++ thread: a long compile or trace does not stop
+# them) [s]
+HEARTBEAT_TIMEOUT_S = 20
+# a barrier waits for the others' compiles (a cold one: minutes on a small machine) and their
+# share of the work: at least BARRIER_FLOOR_S, and BARRIER_FACTOR times what this process took
+# since the previous barrier (the same work on as many devices); a dead process is caught by
+# the heartbeat long before [s]
+BARRIER_FLOOR_S = 300.0
+BARRIER_FACTOR = 4.0
 AUTO = "auto"
 
 
@@ -137,7 +159,10 @@ def initialize(spec: ProcessSpec) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    kwargs: dict[str, Any] = {"initialization_timeout": int(spec.timeout_s) + 30}
+    kwargs: dict[str, Any] = {
+        "initialization_timeout": int(spec.timeout_s) + 30,
+        "heartbeat_timeout_seconds": HEARTBEAT_TIMEOUT_S,
+    }
     if spec.coordinator != AUTO:
         kwargs.update(
             coordinator_address=spec.coordinator,
@@ -171,6 +196,7 @@ def initialize(spec: ProcessSpec) -> None:
         if "before any JAX" in text:
             text = "JAX had already started in this process; initialize first"
         raise DistributedError(f"--coordinator: {where}: {type(e).__name__}: {text[:300]}") from e
+    _LAST_BARRIER["t"] = time.monotonic()
 
 
 class DistributedTimeout(DistributedError):
@@ -195,13 +221,188 @@ def _where(spec: ProcessSpec) -> str:
     return f"{spec.coordinator} ({who}{total})" if who else spec.coordinator
 
 
-def setup(spec: ProcessSpec) -> None:
-    """For a command: :func:`initialize`, and on a time-out the one-line error and exit
-    status 2 at once (:func:`exit_on_timeout`); other failures raise DistributedError."""
+def setup(spec: ProcessSpec, after_failure: Callable[[], str] | None = None) -> None:
+    """For a command: run the rest of it in a supervised child process (:func:`supervise`;
+    this process then never returns), and there :func:`initialize`, with the one-line error
+    and exit status 2 at once on a time-out (:func:`exit_on_timeout`); other failures raise
+    DistributedError. ``after_failure()``: what the parent adds to its line when a peer
+    stopped answering (e.g. how to resume)."""
+    supervise(spec, after_failure)
     try:
         initialize(spec)
     except DistributedTimeout as e:
         exit_on_timeout(e)
+
+
+# -- a peer that stops answering -----------------------------------------------------------
+
+_CHILD_ENV = "NSI_JAX_DISTRIBUTED_STATUS"  # set in the child: the file its activity goes to
+_ACTIVITY = {"context": "", "doing": "start-up"}
+# JAX's fatal output when the coordination service stops this process: its glog lines (and
+# what follows them) are held back while the child runs, and dropped if it was stopped so
+_GLOG_LINE = re.compile(rb"^[EF]\d{4} \d\d:\d\d:\d\d")
+_FATAL = b"Terminating process because the JAX distributed service detected fatal errors"
+
+
+def doing(what: str) -> None:
+    """Record what this process is doing (e.g. "simulate chunk 3/8"), for the line its
+    parent prints if a peer stops answering. No-op outside a supervised child."""
+    _ACTIVITY["doing"] = what
+    _write_activity()
+
+
+@contextlib.contextmanager
+def context(what: str):
+    """Prefix :func:`doing`'s records with ``what`` (e.g. "tune step 4/10") inside."""
+    before = dict(_ACTIVITY)
+    _ACTIVITY.update(context=what, doing="")
+    _write_activity()
+    try:
+        yield
+    finally:
+        _ACTIVITY.update(before)
+
+
+def activity() -> str:
+    c, d = _ACTIVITY["context"], _ACTIVITY["doing"]
+    return f"{c} ({d})" if c and d else c or d
+
+
+def _write_activity() -> None:
+    path = os.environ.get(_CHILD_ENV)
+    if path:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as f:
+            f.write(activity())
+        os.replace(tmp, path)
+
+
+def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None) -> None:
+    """Run this command line again as a child process and leave with its exit status; in
+    the child (or where ``sys.orig_argv`` is missing), return at once.
+
+    The child's stderr passes through, except JAX's fatal log when the coordination service
+    stopped it (a peer stopped answering): then this process prints one line naming the
+    peer (from that log) and what the child was doing (:func:`doing`), plus
+    ``after_failure()``, and exits with status 2. The child leaves within a second when this
+    process dies (``kill -9`` of the visible process stops the work too); SIGINT reaches both
+    (a terminal's Ctrl-C goes to the whole group: the child handles it), SIGTERM is passed on.
+    """
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    if os.environ.get(_CHILD_ENV):
+        _watch_parent(int(os.environ.get(_CHILD_ENV + "_PARENT", "0")))
+        return
+    argv = getattr(sys, "orig_argv", None)
+    if not argv:
+        return
+    fd, status = tempfile.mkstemp(prefix="nsi_jax_activity_")
+    os.close(fd)
+    env = dict(os.environ, **{_CHILD_ENV: status, _CHILD_ENV + "_PARENT": str(os.getpid())})
+    sys.stdout.flush()
+    child = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda sig, frame: child.send_signal(sig))
+    held = _relay(child.stderr, sys.stderr.buffer)
+    rc = child.wait()
+    try:
+        with open(status) as f:
+            what = f.read().strip() or "start-up"
+    except OSError:
+        what = "start-up"
+    finally:
+        for p in (status, status + ".tmp"):
+            with contextlib.suppress(OSError):
+                os.remove(p)
+    if rc < 0 or _FATAL in held:
+        if _FATAL in held:
+            line = _peer_line(spec, held, what)
+        else:
+            who = "" if spec.process_id is None else f" ({spec.process_id})"
+            line = f"this process{who} was ended by signal {-rc} during {what}"
+        if after_failure is not None:
+            with contextlib.suppress(Exception):
+                line += f"; {after_failure()}"
+        print(f"nsi-jax: error: {line}", file=sys.stderr, flush=True)
+        os._exit(2)
+    sys.stderr.buffer.write(held)
+    sys.stderr.flush()
+    os._exit(rc)
+
+
+def _relay(src, dst) -> bytes:
+    """Copy ``src`` to ``dst`` as it comes (progress bars too), holding back everything from
+    the first of JAX's error or fatal log lines on; returns what was held."""
+    held, partial = bytearray(), b""
+    while chunk := os.read(src.fileno(), 65536):
+        if held:
+            held += chunk
+            continue
+        lines = (partial + chunk).split(b"\n")
+        partial = lines.pop()
+        for i, line in enumerate(lines):
+            if _GLOG_LINE.match(line):
+                held += b"\n".join(lines[i:]) + b"\n" + partial
+                break
+            dst.write(line + b"\n")
+        else:
+            if partial and not partial[:1].isupper():  # a progress bar's \r update
+                dst.write(partial)
+                partial = b""
+        dst.flush()
+    return bytes(held) + (partial if not held else b"")
+
+
+def _peer_line(spec: ProcessSpec, log: bytes, what: str) -> str:
+    """ "process P of N stopped answering during WHAT; this process (I) stopped too"."""
+    text = log.decode(errors="replace")
+    me, n = spec.process_id, spec.num_processes
+    found = re.search(r"stopped sending heartbeats\):\s*([\d,\s]+?)\s*The tasks", text)
+    found = found or re.search(r"Task (\d+) heartbeat timeout", text)
+    if found:
+        peers = ", ".join(x for x in re.split(r"[,\s]+", found.group(1)) if x)
+    elif me not in (None, 0) and _FATAL.decode() in text:
+        peers = "0"  # the coordinator's service is gone (its socket closed)
+    else:
+        peers = "another process"
+    who = f"process {peers}" if peers[:1].isdigit() else peers
+    total = f" of {n}" if n is not None else ""
+    self_ = f" ({me})" if me is not None else ""
+    return (
+        f"{who}{total} stopped answering during {what}; this process{self_} stopped too "
+        f"(JAX's coordination service lost it for {HEARTBEAT_TIMEOUT_S} s or its "
+        "coordinator is gone)"
+    )
+
+
+_PEER_LOST = ("Gloo", "Connection closed by peer", "Connection reset", "UNAVAILABLE")
+
+
+def wait_if_peer_lost(error: BaseException) -> None:
+    """After ``error`` in a supervised child of a several-process run: when it reads like a
+    collective whose peer is gone (Gloo's "connection closed by peer"), wait for JAX's
+    coordination service to stop this process (it names the peer, and the parent says so),
+    at most the heartbeat time-out and 15 s more; then, or at once for any other error,
+    return (the caller reports ``error``)."""
+    text = str(error)
+    if os.environ.get(_CHILD_ENV) and any(k in text for k in _PEER_LOST):
+        time.sleep(HEARTBEAT_TIMEOUT_S + 15)
+
+
+def _watch_parent(parent: int) -> None:
+    """In the child: leave at once (status 2) when the supervising parent is gone."""
+    if parent <= 0:
+        return
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(2)
+
+    threading.Thread(target=watch, name="nsi_jax parent watch", daemon=True).start()
 
 
 # -- who am I ------------------------------------------------------------------------------
@@ -288,14 +489,25 @@ def replicate(tree: Any, mesh) -> Any:
     return jax.tree.map(put, tree)
 
 
-def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
+def barrier_timeout_s(own_s: float) -> float:
+    """How long a barrier waits for the others, given that this process took ``own_s``
+    seconds since the previous one: ``max(BARRIER_FLOOR_S, BARRIER_FACTOR * own_s)``."""
+    return max(BARRIER_FLOOR_S, BARRIER_FACTOR * own_s)
+
+
+def barrier(name: str, timeout_s: float | None = None) -> None:
     """Wait until every process has reached the barrier ``name`` (the coordination service's,
-    not a collective: no Gloo time-out however long the others take). No-op on one process."""
+    not a collective: no Gloo time-out however long the others take), at most ``timeout_s``
+    (default :func:`barrier_timeout_s` of this process's time since its previous barrier).
+    No-op on one process."""
     from jax._src import distributed as jax_distributed
 
     client = jax_distributed.global_state.client
     if client is None or not is_multiprocess():
         return
+    now = time.monotonic()
+    if timeout_s is None:
+        timeout_s = barrier_timeout_s(now - _LAST_BARRIER.get("t", now))
     _BARRIERS[name] = _BARRIERS.get(name, 0) + 1
     try:
         client.wait_at_barrier(f"nsi_jax/{name}/{_BARRIERS[name]}", int(timeout_s * 1000))
@@ -303,11 +515,46 @@ def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
         text = " ".join(str(e).split())[:300]
         raise DistributedError(
             f"process {jax_index()}: the other processes did not reach '{name}' within "
-            f"{timeout_s:g} s ({text}); see their output"
+            f"{timeout_s:g} s during {activity()} ({text}); see their output"
         ) from e
+    _LAST_BARRIER["t"] = time.monotonic()
 
 
 _BARRIERS: dict[str, int] = {}
+_LAST_BARRIER: dict[str, float] = {}
+
+
+def check_same_file(option: str, path: Path, fix: str) -> None:
+    """Every process reads ``path`` (e.g. ``--resume``'s checkpoint): refuse with one
+    :class:`ConfigError` line on every process when one of them cannot see it or sees other
+    bytes than process 0. Goes through the coordination service's key-value store (no
+    collective, nothing to compile). No-op on one process."""
+    import hashlib
+
+    from jax._src import distributed as jax_distributed
+
+    client = jax_distributed.global_state.client
+    if client is None or not is_multiprocess():
+        return
+    try:
+        mine = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        mine = "missing"
+    key = f"nsi_jax/file/{option}/{path}"
+    client.key_value_set(f"{key}/{jax_index()}", mine)
+    n = process_count()
+    wait_ms = int(barrier_timeout_s(0.0) * 1000)
+    seen = [client.blocking_key_value_get(f"{key}/{i}", wait_ms) for i in range(n)]
+    missing = [i for i in range(n) if seen[i] == "missing"]
+    if missing:
+        who = ", ".join(map(str, missing))
+        raise ConfigError(f"{option}: process {who} of {n} cannot see '{path}'; {fix}")
+    other = [i for i in range(n) if seen[i] != seen[0]]
+    if other:
+        raise ConfigError(
+            f"{option}: process {', '.join(map(str, other))} of {n} sees another '{path}' "
+            f"than process 0 (other bytes); {fix}"
+        )
 
 
 def jax_index() -> int:

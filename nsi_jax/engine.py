@@ -540,10 +540,12 @@ def simulate(
     # replicated: gains from a file and the tuner's replicated θ run the same program
     gains = replicate(gains, mesh)
     outs, eps_all = [], []
+    n_chunks = -(-n_episodes // chunk)
     for start in range(0, n_episodes, chunk):
         count = min(chunk, n_episodes - start)
         # padded chunk: the extra episodes are dropped below
         if multi:  # global arrays: each process samples the episodes of its own devices
+            distributed.doing(f"simulate chunk {start // chunk + 1}/{n_chunks}")
             eps = distributed.shard_from_local(
                 lambda a, b, s=start: sample_chunk(key, jnp.arange(s + a, s + b)), chunk, sharding
             )

@@ -118,7 +118,7 @@ def _check_args(args) -> None:
     out = Path(args.out).expanduser()
     dist = distributed.spec_from_args(args)  # several processes: only process 0 writes
     if args.resume:  # every process reads the checkpoint (a folder they all see)
-        if not (out / "checkpoint.npz").is_file():
+        if dist is None and not (out / "checkpoint.npz").is_file():  # several: once joined
             raise ConfigError(
                 f"--resume: no checkpoint at '{out / 'checkpoint.npz'}'; run without --resume"
             )
@@ -183,8 +183,15 @@ def _tune(args: argparse.Namespace) -> int:
     out = Path(args.out).expanduser()
     dist, writer = distributed.spec_from_args(args), True
     if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
-        distributed.setup(dist)
+        distributed.setup(dist, after_failure=lambda: _after_peer_failure(args, out))
         writer = distributed.is_writer()
+        if args.resume:
+            distributed.check_same_file(
+                "--resume",
+                out / CHECKPOINT,
+                "--out must be a folder every process sees (a shared file system), or copy "
+                "the checkpoint there",
+            )
     cache_root = base.setup_compilation_cache(not args.no_cache)
     hint = base.warm_start("tune", args) if dist is None else None
     robot = base._load_robot(args.robot)
@@ -360,6 +367,18 @@ def _tune(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+
+
+def _after_peer_failure(args, out: Path) -> str:
+    """What a tune whose peer stopped answering says after its line: how to go on."""
+    from .tuner import CHECKPOINT
+
+    if (out / CHECKPOINT).is_file():
+        return (
+            f"the checkpoint in '{out}' holds the last evaluated step: resume with: "
+            f"nsi-jax {_resume_command(args)}"
+        )
+    return "no checkpoint was written yet: start it again"
 
 
 def _resume_command(args) -> str:

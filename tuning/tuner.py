@@ -251,6 +251,7 @@ class Tuner:
         self._to_gains = jax.jit(p.param.to_gains)
         self.train_key = jax.random.key(settings.seed)
         self.heldout_key = jax.random.key(settings.heldout_seed)
+        self._at = "of the start gains"  # what evaluate() evaluates, for distributed.doing
 
     def _update_fn(self, theta, opt_state, grad):
         updates, new_state = self.opt.update(grad, opt_state, theta)
@@ -284,17 +285,18 @@ class Tuner:
     def evaluate(self, theta) -> tuple[float, Any]:
         """Held-out loss and the simulation result of θ on the fixed held-out set."""
         p = self.problem
-        res = engine.simulate(
-            p.robot,
-            self.gains(theta),
-            p.spec,
-            self.heldout_key,
-            self.settings.heldout,
-            config=p.config,
-            chunk_size=self.settings.heldout,
-            decimate=p.decimate,
-            program_dir=self.program_dir,
-        )
+        with distributed.context(f"tune held-out evaluation {self._at}"):
+            res = engine.simulate(
+                p.robot,
+                self.gains(theta),
+                p.spec,
+                self.heldout_key,
+                self.settings.heldout,
+                config=p.config,
+                chunk_size=self.settings.heldout,
+                decimate=p.decimate,
+                program_dir=self.program_dir,
+            )
         loss, _ = heldout_loss(p, res.metrics)
         return loss, res
 
@@ -338,6 +340,8 @@ class Tuner:
                     save_checkpoint(checkpoint, state, fp)
             while state.step < s.steps:
                 k = state.step
+                distributed.doing(f"tune step {k + 1}/{s.steps}")
+                self._at = f"after step {k + 1}/{s.steps}"
                 out = self.gradient(state.theta, k)
                 loss = float(out.loss)
                 finite = bool(
