@@ -159,6 +159,8 @@ def initialize(spec: ProcessSpec) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # not used here; its poll would log the coordinator's loss next to our line
+    jax.config.update("jax_enable_preemption_service", False)
     kwargs: dict[str, Any] = {
         "initialization_timeout": int(spec.timeout_s) + 30,
         "heartbeat_timeout_seconds": HEARTBEAT_TIMEOUT_S,
@@ -306,7 +308,7 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
     child = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda sig, frame: child.send_signal(sig))
-    held = _relay(child.stderr, sys.stderr.buffer)
+    held, told = _relay(child.stderr, sys.stderr.buffer)
     rc = child.wait()
     try:
         with open(status) as f:
@@ -317,6 +319,8 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
         for p in (status, status + ".tmp"):
             with contextlib.suppress(OSError):
                 os.remove(p)
+    if told and rc != 0:  # the child said why in its own line (then JAX may have stopped it)
+        os._exit(rc if rc > 0 else 2)
     if rc < 0 or _FATAL in held:
         if _FATAL in held:
             line = _peer_line(spec, held, what)
@@ -333,10 +337,11 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
     os._exit(rc)
 
 
-def _relay(src, dst) -> bytes:
+def _relay(src, dst) -> tuple[bytes, bool]:
     """Copy ``src`` to ``dst`` as it comes (progress bars too), holding back everything from
-    the first of JAX's error or fatal log lines on; returns what was held."""
-    held, partial = bytearray(), b""
+    the first of JAX's error or fatal log lines on; returns what was held, and whether a line
+    ``nsi-jax: error: ...`` went through."""
+    held, partial, told = bytearray(), b"", False
     while chunk := os.read(src.fileno(), 65536):
         if held:
             held += chunk
@@ -348,12 +353,13 @@ def _relay(src, dst) -> bytes:
                 held += b"\n".join(lines[i:]) + b"\n" + partial
                 break
             dst.write(line + b"\n")
+            told = told or line.startswith(b"nsi-jax: error:")
         else:
             if partial and not partial[:1].isupper():  # a progress bar's \r update
                 dst.write(partial)
                 partial = b""
         dst.flush()
-    return bytes(held) + (partial if not held else b"")
+    return bytes(held) + (partial if not held else b""), told
 
 
 def _peer_line(spec: ProcessSpec, log: bytes, what: str) -> str:
@@ -362,20 +368,17 @@ def _peer_line(spec: ProcessSpec, log: bytes, what: str) -> str:
     me, n = spec.process_id, spec.num_processes
     found = re.search(r"stopped sending heartbeats\):\s*([\d,\s]+?)\s*The tasks", text)
     found = found or re.search(r"Task (\d+) heartbeat timeout", text)
+    why = f"no heartbeat for {HEARTBEAT_TIMEOUT_S} s"
     if found:
         peers = ", ".join(x for x in re.split(r"[,\s]+", found.group(1)) if x)
-    elif me not in (None, 0) and _FATAL.decode() in text:
-        peers = "0"  # the coordinator's service is gone (its socket closed)
+    elif me not in (None, 0):
+        peers, why = "0", "its coordination service is gone"
     else:
-        peers = "another process"
+        peers, why = "another process", "JAX's coordination service stopped this one"
     who = f"process {peers}" if peers[:1].isdigit() else peers
     total = f" of {n}" if n is not None else ""
     self_ = f" ({me})" if me is not None else ""
-    return (
-        f"{who}{total} stopped answering during {what}; this process{self_} stopped too "
-        f"(JAX's coordination service lost it for {HEARTBEAT_TIMEOUT_S} s or its "
-        "coordinator is gone)"
-    )
+    return f"{who}{total} stopped answering during {what} ({why}); this process{self_} stopped too"
 
 
 _PEER_LOST = ("Gloo", "Connection closed by peer", "Connection reset", "UNAVAILABLE")
@@ -545,6 +548,7 @@ def check_same_file(option: str, path: Path, fix: str) -> None:
     n = process_count()
     wait_ms = int(barrier_timeout_s(0.0) * 1000)
     seen = [client.blocking_key_value_get(f"{key}/{i}", wait_ms) for i in range(n)]
+    barrier(f"file {option}")  # every process has read every answer before any one leaves
     missing = [i for i in range(n) if seen[i] == "missing"]
     if missing:
         who = ", ".join(map(str, missing))

@@ -252,3 +252,189 @@ def test_one_process_needs_no_distributed_start():
     assert distributed.spec_from_args(_ns(coordinator="h:1", num_processes=1, process_id=0)) is None
     spec = distributed.spec_from_args(_ns(coordinator="auto"))
     assert spec is not None and spec.coordinator == "auto"
+
+
+# -- a peer that stops answering (issue 31) ------------------------------------------------
+
+# the survivor must stop within this many seconds of the kill: JAX's heartbeat time-out
+# (distributed.HEARTBEAT_TIMEOUT_S = 20 s; a coordinator that is gone: at once) plus its check
+# period and this machine's load; the issue's bound
+STOP_WITHIN_S = 60
+
+
+def _kill_when(procs, pattern: str, victim: int, timeout: float = TIMEOUT_S) -> float:
+    """SIGKILL the process group of ``procs[victim]`` once process 0's log shows ``pattern``
+    (its progress bar mid-run); returns the time of the kill."""
+    t0 = time.monotonic()
+    log = procs[0][1]
+    while pattern not in log.read_text(errors="replace"):
+        if time.monotonic() - t0 > timeout or any(p.poll() is not None for p, _ in procs):
+            pytest.fail(f"'{pattern}' never came:\n" + _tails(procs))
+        time.sleep(0.2)
+    os.killpg(procs[victim][0].pid, signal.SIGKILL)
+    return time.monotonic()
+
+
+def _survivor(procs, victim: int, t_kill: float) -> tuple[int, float, list[str]]:
+    """Exit status, seconds from the kill to its exit, and the log lines of the survivor."""
+    p, log = procs[1 - victim]
+    try:
+        p.wait(STOP_WITHIN_S + 60)
+    except subprocess.TimeoutExpired:
+        pass
+    elapsed = time.monotonic() - t_kill
+    _wait(procs, timeout=1)
+    return p.returncode, elapsed, log.read_text(errors="replace").replace("\r", "\n").splitlines()
+
+
+def _two(command: list[str], tmp_path: Path, outs: tuple[str, str], tag: str) -> list:
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for i in (0, 1):
+        args = _python_module(
+            *command,
+            "--out",
+            str(tmp_path / outs[i]),
+            "--coordinator",
+            coordinator,
+            "--num-processes",
+            "2",
+            "--process-id",
+            str(i),
+        )
+        procs.append(_start(args, tmp_path / f"{tag}{i}.log"))
+    return procs
+
+
+def _assert_one_line_of_ours(lines: list[str], pattern: str, elapsed: float, rc: int) -> None:
+    import re
+
+    ours = [x for x in lines if x.startswith("nsi-jax: error:")]
+    assert len(ours) == 1 and re.fullmatch(pattern, ours[0]), lines[-8:]
+    assert rc == 2, lines[-8:]
+    assert elapsed < STOP_WITHIN_S, elapsed
+    # JAX's fatal log (its C++ stack trace) is held back, no Python traceback either
+    text = "\n".join(lines)
+    assert "Check failure" not in text and "Traceback" not in text and " @ 0x" not in text
+
+
+@pytest.mark.heavy  # two processes, the suite's cached episode program (4 episodes, 0.1 s)
+@pytest.mark.parametrize("victim", [1, 0])
+def test_killed_peer_stops_simulate_with_one_line(runs, tmp_path, victim):
+    """One of two ``simulate`` processes killed mid-run (SIGKILL of its whole group: a host
+    that dies): the other stops within STOP_WITHIN_S with one line naming the dead process
+    and the chunk, exit 2, and process 0 writes nothing. Killing process 1 leaves process 0
+    to JAX's heartbeat; killing process 0 takes the coordination service with it."""
+    from distributed_worker import episode_spec
+
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text(yaml.safe_dump(episode_spec().to_dict()))
+    # 60 chunks of the test's cached 4-episode program: several seconds of running after
+    # the start, so the kill lands mid-run
+    command = ["simulate", "--spec", str(spec_file), "--episodes", "240", "--chunk-size", "4"]
+    procs = _two(command, tmp_path, ("out0", "out1"), "kill")
+    t_kill = _kill_when(procs, " 8/240 ", victim)
+    rc, elapsed, lines = _survivor(procs, victim, t_kill)
+    _assert_one_line_of_ours(
+        lines,
+        rf"nsi-jax: error: process {victim} of 2 stopped answering during simulate chunk "
+        rf"\d+/60 \(.*\); this process \({1 - victim}\) stopped too",
+        elapsed,
+        rc,
+    )
+    assert not (tmp_path / "out0").is_dir() or not any((tmp_path / "out0").iterdir())
+    assert not (tmp_path / "out1").exists()
+
+
+@pytest.mark.heavy  # three two-process tunes of the worker's problem (its XLA programs cached)
+def test_killed_peer_stops_tune_and_resume_gives_the_uninterrupted_result(runs, tmp_path):
+    """Two ``tune`` processes, process 1 killed after step 2 of 4: process 0 stops with one
+    line naming it and the step and saying how to resume; ``--resume`` where process 1 sees
+    no checkpoint is refused in one line on both (exit 2); resumed on both, the gains file is
+    byte for byte the uninterrupted run's (a resumed run replays the same minibatches on the
+    same device count)."""
+    from distributed_worker import N_EPISODES, episode_spec
+
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text(yaml.safe_dump(episode_spec().to_dict()))
+    n = str(N_EPISODES)
+    command = ["tune", "--spec", str(spec_file), "--steps", "4", "--eval-every", "1"]
+    command += ["--batch", n, "--heldout", n]
+    full = _two(command, tmp_path, ("full", "full"), "full")
+    assert _wait(full) == [0, 0], _tails(full)
+
+    procs = _two(command, tmp_path, ("cut", "cut"), "cut")
+    t_kill = _kill_when(procs, " 2/4 ", 1)
+    rc, elapsed, lines = _survivor(procs, 1, t_kill)
+    _assert_one_line_of_ours(
+        lines,
+        r"nsi-jax: error: process 1 of 2 stopped answering during tune .*step [2-4]/4.*; "
+        r"this process \(0\) stopped too; the checkpoint in '.*cut' holds the last evaluated "
+        r"step: resume with: nsi-jax .* --resume",
+        elapsed,
+        rc,
+    )
+    assert not (tmp_path / "cut" / "gains.yaml").exists()
+
+    unseen = _two([*command, "--resume"], tmp_path, ("cut", "elsewhere"), "unseen")
+    assert _wait(unseen) == [2, 2], _tails(unseen)
+    for _, log in unseen:
+        ours = [x for x in log.read_text().splitlines() if x.startswith("nsi-jax: error:")]
+        assert len(ours) == 1 and "--resume: process 1 of 2 cannot see" in ours[0], ours
+
+    resumed = _two([*command, "--resume"], tmp_path, ("cut", "cut"), "resumed")
+    assert _wait(resumed) == [0, 0], _tails(resumed)
+    full_gains = (tmp_path / "full" / "gains.yaml").read_bytes()
+    assert (tmp_path / "cut" / "gains.yaml").read_bytes() == full_gains
+
+
+# JAX's own log when its coordination service stops a process (jax 0.10, abridged)
+_HEARTBEAT_LOG = b"""E1221 23:28:00.735173    6433 coordination_service.cc:1549] [1063] Use error \
+polling to propagate the following error to all tasks: UNAVAILABLE: The following tasks are \
+unhealthy (stopped sending heartbeats):
+1
+The tasks have crashed. Check the task logs for an earlier error.
+F1221 23:28:00.735574    6444 client.h:80] Terminating process because the JAX distributed \
+service detected fatal errors. This most likely indicates that another task died
+*** Check failure stack trace: ***
+    @     0x7f5264040634  absl::lts_20260107::log_internal::LogMessage::SendToLog()
+"""
+_COORDINATOR_GONE_LOG = b"""E1221 23:28:15.109856    6862 coordination_service_agent.cc:289] \
+Polled an error from coordination service (this can be an error from this or another task).
+F1221 23:28:15.109892    6862 client.h:80] Terminating process because the JAX distributed \
+service detected fatal errors. This most likely indicates that another task died
+:UNKNOWN:Error received from peer  {grpc_status:14, grpc_message:"Socket closed"}
+"""
+
+
+@pytest.mark.parametrize(
+    ("log", "me", "peer", "why"),
+    [
+        (_HEARTBEAT_LOG, 0, "process 1 of 2", "no heartbeat for 20 s"),
+        (_COORDINATOR_GONE_LOG, 1, "process 0 of 2", "its coordination service is gone"),
+    ],
+)
+def test_the_parents_line_names_the_peer_from_jaxs_log(log, me, peer, why):
+    spec = distributed.ProcessSpec("127.0.0.1:1234", 2, me)
+    line = distributed._peer_line(spec, log, "simulate chunk 3/8")
+    assert line == (
+        f"{peer} stopped answering during simulate chunk 3/8 ({why}); this process ({me}) "
+        "stopped too"
+    )
+
+
+def test_relay_passes_output_through_and_holds_jaxs_fatal_log():
+    """What the child prints reaches the terminal as it comes (a progress bar's \\r updates
+    too); from JAX's first error line on, the rest is held back (the parent drops it when
+    JAX stopped the child)."""
+    import io
+
+    r, w = os.pipe()
+    ours = b"nsi-jax simulate: robot=panda\n\rsimulating:  50%|##| 2/4"
+    os.write(w, ours + b"\nnsi-jax: error: x\n" + _HEARTBEAT_LOG)
+    os.close(w)
+    out = io.BytesIO()
+    with os.fdopen(r, "rb") as src:
+        held, told = distributed._relay(src, out)
+    assert out.getvalue() == ours + b"\nnsi-jax: error: x\n"
+    assert held == _HEARTBEAT_LOG and told
