@@ -243,7 +243,12 @@ _ACTIVITY = {"context": "", "doing": "start-up"}
 # JAX's fatal output when the coordination service stops this process: its glog lines (and
 # what follows them) are held back while the child runs, and dropped if it was stopped so
 _GLOG_LINE = re.compile(rb"^[EF]\d{4} \d\d:\d\d:\d\d")
-_FATAL = b"Terminating process because the JAX distributed service detected fatal errors"
+# what the service logs when a peer is gone (this process may then fail on its own first,
+# e.g. a barrier that the service failed: the parent still names the peer)
+_PEER_GONE = re.compile(
+    rb"Terminating process because the JAX distributed service detected fatal errors"
+    rb"|stopped sending heartbeats|Task \d+ heartbeat timeout"
+)
 
 
 def doing(what: str) -> None:
@@ -321,8 +326,8 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
                 os.remove(p)
     if told and rc != 0:  # the child said why in its own line (then JAX may have stopped it)
         os._exit(rc if rc > 0 else 2)
-    if rc < 0 or _FATAL in held:
-        if _FATAL in held:
+    if rc < 0 or (rc > 0 and _PEER_GONE.search(held)):
+        if _PEER_GONE.search(held):
             line = _peer_line(spec, held, what)
         else:
             who = "" if spec.process_id is None else f" ({spec.process_id})"
@@ -543,11 +548,17 @@ def check_same_file(option: str, path: Path, fix: str) -> None:
         mine = hashlib.sha256(Path(path).read_bytes()).hexdigest()
     except OSError:
         mine = "missing"
-    key = f"nsi_jax/file/{option}/{path}"
-    client.key_value_set(f"{key}/{jax_index()}", mine)
+    key = f"nsi_jax/file/{option}"  # not the path: each process names its own
     n = process_count()
-    wait_ms = int(barrier_timeout_s(0.0) * 1000)
-    seen = [client.blocking_key_value_get(f"{key}/{i}", wait_ms) for i in range(n)]
+    wait_s = barrier_timeout_s(0.0)
+    try:
+        client.key_value_set(f"{key}/{jax_index()}", mine)
+        seen = [client.blocking_key_value_get(f"{key}/{i}", int(wait_s * 1000)) for i in range(n)]
+    except Exception as e:
+        raise DistributedError(
+            f"{option}: process {jax_index()} of {n}: the other processes did not say within "
+            f"{wait_s:g} s whether they see '{path}'; see their output"
+        ) from e
     barrier(f"file {option}")  # every process has read every answer before any one leaves
     missing = [i for i in range(n) if seen[i] == "missing"]
     if missing:
@@ -612,10 +623,12 @@ def _gather_program(mesh):
 
 
 def finish(ok: bool) -> None:
-    """End of a command on every process: process 0 tells the others whether it succeeded
-    (one broadcast; it also keeps them until process 0 is done writing). On the other
-    processes, raises :class:`DistributedError` when process 0 failed. No-op on one process."""
-    if not is_multiprocess():
+    """End of a command on every process: process 0, done writing, lets the others go (a
+    barrier and one broadcast). Where process 0 failed (``ok`` False) it leaves at once
+    instead: the others may have failed too (an input every process refuses) or wait for it,
+    and they see it gone (:func:`supervise`). On the other processes, raises
+    :class:`DistributedError` when process 0 said it failed. No-op on one process."""
+    if not is_multiprocess() or (not ok and is_writer()):
         return
     import numpy as np
     from jax.experimental import multihost_utils
