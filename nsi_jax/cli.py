@@ -504,6 +504,10 @@ def main(argv: Sequence[str] | None = None, extend=None) -> int:
 
     args = build_parser(extend).parse_args(argv)
     robot_cli.CLI_OPTIONS = robot_cli.robot_options(args)
+    from nsi_jax import distributed
+
+    # several processes run the command again as a supervised child: only a real command line
+    distributed.SUPERVISE["command_line"] = argv is None
     try:
         return int(args.func(args))
     except NsiJaxError as e:

@@ -238,6 +238,7 @@ def setup(spec: ProcessSpec, after_failure: Callable[[], str] | None = None) -> 
 
 # -- a peer that stops answering -----------------------------------------------------------
 
+SUPERVISE = {"command_line": False}  # set by nsi_jax.cli.main: parsed from sys.argv
 _CHILD_ENV = "NSI_JAX_DISTRIBUTED_STATUS"  # set in the child: the file its activity goes to
 _ACTIVITY = {"context": "", "doing": "start-up"}
 # JAX's fatal output when the coordination service stops this process: its glog lines (and
@@ -304,8 +305,8 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
         _watch_parent(int(os.environ.get(_CHILD_ENV + "_PARENT", "0")))
         return
     argv = getattr(sys, "orig_argv", None)
-    if not argv:
-        return
+    if not argv or not SUPERVISE["command_line"]:
+        return  # e.g. main() called in-process: there is no command line to run again
     fd, status = tempfile.mkstemp(prefix="nsi_jax_activity_")
     os.close(fd)
     env = dict(os.environ, **{_CHILD_ENV: status, _CHILD_ENV + "_PARENT": str(os.getpid())})

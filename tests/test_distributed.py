@@ -1,7 +1,11 @@
 """Several processes through jax.distributed (issue 13): two processes on 127.0.0.1 (CPU, Gloo,
 one device each) give the single-process ``simulate`` metrics and tuning gradient for the same
 key; the command line runs on two processes with process 0 alone writing; an unreachable
-coordinator fails fast with one line; bad options are refused before JAX starts.
+coordinator fails fast with one line; bad options are refused before JAX starts. Issue 31:
+one of two processes killed mid-``simulate`` or mid-``tune`` stops the other within a minute
+with one line naming it (exit 2, nothing written), ``tune --resume`` then gives the
+uninterrupted gains byte for byte, and a checkpoint that one process cannot see is refused in
+one line on every process.
 
 The processes run tests/distributed_worker.py (small: 4 episodes of 0.1 s, test_tuning's
 scenario). They use the suite's cache folder (``$NSI_JAX_TEST_CACHE`` or ``.jax_cache``) so a
