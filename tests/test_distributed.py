@@ -266,15 +266,24 @@ def test_one_process_needs_no_distributed_start():
 STOP_WITHIN_S = 60
 
 
-def _kill_when(procs, pattern: str, victim: int, timeout: float = TIMEOUT_S) -> float:
-    """SIGKILL the process group of ``procs[victim]`` once process 0's log shows ``pattern``
-    (its progress bar mid-run); returns the time of the kill."""
+def _kill_when(procs, total: int, victim: int, timeout: float = TIMEOUT_S) -> float:
+    """SIGKILL the process group of ``procs[victim]`` once process 0's progress bar shows
+    at least one item of ``total`` done and not half of them (mid-run; the bar skips counts
+    when items come fast); returns the time of the kill."""
+    import re
+
     t0 = time.monotonic()
     log = procs[0][1]
-    while pattern not in log.read_text(errors="replace"):
+    bar = re.compile(rf"\| *(\d+)/{total} \[")
+
+    def mid_run() -> bool:
+        done = [int(x) for x in bar.findall(log.read_text(errors="replace"))]
+        return any(0 < d <= total // 2 for d in done)
+
+    while not mid_run():
         if time.monotonic() - t0 > timeout or any(p.poll() is not None for p, _ in procs):
-            pytest.fail(f"'{pattern}' never came:\n" + _tails(procs))
-        time.sleep(0.2)
+            pytest.fail(f"no progress bar mid-run (of {total}):\n" + _tails(procs))
+        time.sleep(0.1)
     os.killpg(procs[victim][0].pid, signal.SIGKILL)
     return time.monotonic()
 
@@ -324,7 +333,7 @@ def _assert_one_line_of_ours(lines: list[str], pattern: str, elapsed: float, rc:
 
 @pytest.mark.heavy  # two processes, the suite's cached episode program (4 episodes, 0.1 s)
 @pytest.mark.parametrize("victim", [1, 0])
-def test_killed_peer_stops_simulate_with_one_line(runs, tmp_path, victim):
+def test_killed_peer_stops_simulate_with_one_line(tmp_path, victim):
     """One of two ``simulate`` processes killed mid-run (SIGKILL of its whole group: a host
     that dies): the other stops within STOP_WITHIN_S with one line naming the dead process
     and the chunk, exit 2, and process 0 writes nothing. Killing process 1 leaves process 0
@@ -333,16 +342,16 @@ def test_killed_peer_stops_simulate_with_one_line(runs, tmp_path, victim):
 
     spec_file = tmp_path / "spec.yaml"
     spec_file.write_text(yaml.safe_dump(episode_spec().to_dict()))
-    # 60 chunks of the test's cached 4-episode program: several seconds of running after
-    # the start, so the kill lands mid-run
-    command = ["simulate", "--spec", str(spec_file), "--episodes", "240", "--chunk-size", "4"]
+    # 150 chunks of the worker's cached 4-episode program: over ten seconds of running after
+    # the compile (measured 4,700 env-steps/s on 2 cores), so the kill lands mid-run
+    command = ["simulate", "--spec", str(spec_file), "--episodes", "600", "--chunk-size", "4"]
     procs = _two(command, tmp_path, ("out0", "out1"), "kill")
-    t_kill = _kill_when(procs, " 8/240 ", victim)
+    t_kill = _kill_when(procs, 600, victim)
     rc, elapsed, lines = _survivor(procs, victim, t_kill)
     _assert_one_line_of_ours(
         lines,
         rf"nsi-jax: error: process {victim} of 2 stopped answering during simulate chunk "
-        rf"\d+/60 \(.*\); this process \({1 - victim}\) stopped too",
+        rf"\d+/150 \(.*\); this process \({1 - victim}\) stopped too",
         elapsed,
         rc,
     )
@@ -351,7 +360,7 @@ def test_killed_peer_stops_simulate_with_one_line(runs, tmp_path, victim):
 
 
 @pytest.mark.heavy  # three two-process tunes of the worker's problem (its XLA programs cached)
-def test_killed_peer_stops_tune_and_resume_gives_the_uninterrupted_result(runs, tmp_path):
+def test_killed_peer_stops_tune_and_resume_gives_the_uninterrupted_result(tmp_path):
     """Two ``tune`` processes, process 1 killed after step 2 of 4: process 0 stops with one
     line naming it and the step and saying how to resume; ``--resume`` where process 1 sees
     no checkpoint is refused in one line on both (exit 2); resumed on both, the gains file is
@@ -368,7 +377,7 @@ def test_killed_peer_stops_tune_and_resume_gives_the_uninterrupted_result(runs, 
     assert _wait(full) == [0, 0], _tails(full)
 
     procs = _two(command, tmp_path, ("cut", "cut"), "cut")
-    t_kill = _kill_when(procs, " 2/4 ", 1)
+    t_kill = _kill_when(procs, 4, 1)
     rc, elapsed, lines = _survivor(procs, 1, t_kill)
     _assert_one_line_of_ours(
         lines,
