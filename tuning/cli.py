@@ -225,6 +225,8 @@ def _tune(args: argparse.Namespace) -> int:
         config = families.family_config(family, family_options)
     if family is not None and args.gains is None:
         start = families.family_default_gains(family, robot)[0]
+    elif family is not None:
+        start = _family_start(args.gains, robot, family)
     else:
         start = base.load_gains_arg(args, robot)
     if family is not None:
@@ -391,6 +393,34 @@ def _after_peer_failure(args, out: Path) -> str:
             f"nsi-jax {_resume_command(args)}"
         )
     return "no checkpoint was written yet: start it again"
+
+
+def _family_start(path: str, robot, family: str):
+    """Start gains for ``tune --for family --gains path``: gains of another law (e.g. a
+    canonical tune) are converted as ``export`` converts them, and the tune refits the
+    controller's parameters from that projection."""
+    from nsi_jax import robot_formats
+    from nsi_jax.errors import ConfigError
+    from nsi_jax.gains_io import canonical_family, gains_from_dict, read_yaml
+
+    try:
+        data = read_yaml(path)
+        gains = gains_from_dict(data, robot, source=path)
+    except ConfigError as e:
+        raise ConfigError(f"--gains: {e}") from e
+    meta = data.get("meta") if isinstance(data.get("meta"), dict) else {}
+    src_family, src_options = canonical_family(meta)
+    if src_family == family:
+        return gains
+    rsg, changes, _ = robot_formats.convert(
+        gains, robot, family, source_family=src_family, source_options=src_options
+    )
+    print(
+        f"nsi-jax: --gains: converted to {family} as `export` would ({len(changes)} change(s)); "
+        "tuning from that projection",
+        file=sys.stderr,
+    )
+    return rsg.gains
 
 
 def _resume_command(args) -> str:
