@@ -429,6 +429,6 @@ def conversion_cost(meta: Mapping[str, Any], rsg, robot: Robot) -> list[str]:
         f"{fig(recorded, 'peak_rot_deg', ' deg')}; diverged {now['diverged']} vs "
         f"{recorded.get('diverged', 'n/a')}",
         f"  `nsi-jax tune --for {rsg.family}` tunes within what {rsg.family} holds (no "
-        "conversion); `nsi-jax check --format "
-        f"{rsg.family}` re-simulates this file",
+        f"conversion; `--gains` of these gains refits from this projection); `nsi-jax check "
+        f"--format {rsg.family}` re-simulates this file",
     ]
