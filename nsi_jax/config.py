@@ -102,7 +102,11 @@ def load_yaml(cls: type[T], path: str | Path) -> T:
     if not p.is_file():
         raise ConfigError(f"{p}: file not found")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read: {e}") from e
+    try:
+        data = yaml.safe_load(text) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML: {e}") from e
     if not isinstance(data, Mapping):

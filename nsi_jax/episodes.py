@@ -24,6 +24,15 @@ from .robot import Robot
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
 PULSE_SHAPES = ("rect", "half_sine")
+MAX_STEPS = 2**31 - 1  # step indices are int32 in the engine's scan
+
+
+def _number(field: str, v: float, lo: float = 0.0, strict: bool = True) -> None:
+    """``v`` finite and > ``lo`` (``strict``) or >= ``lo``; ConfigError naming ``field``."""
+    if not (np.isfinite(v) and (v > lo if strict else v >= lo)):
+        raise ConfigError(
+            f"{field}: must be a finite number {'>' if strict else '>='} {lo}, got {v}"
+        )
 
 
 def _range(field: str, r: tuple[float, float], lo: float = 0.0, strict: bool = False) -> None:
@@ -44,10 +53,18 @@ class TimingSpec:
     substeps: int = 1
 
     def __post_init__(self):
-        if not self.duration_s > 0:
-            raise ConfigError(f"timing.duration_s: must be > 0, got {self.duration_s}")
-        if not self.control_dt_s > 0:
-            raise ConfigError(f"timing.control_dt_s: must be > 0, got {self.control_dt_s}")
+        _number("timing.duration_s", self.duration_s)
+        _number("timing.control_dt_s", self.control_dt_s)
+        if self.control_dt_s > self.duration_s:
+            raise ConfigError(
+                f"timing.control_dt_s: {self.control_dt_s} s is longer than the episode "
+                f"(timing.duration_s {self.duration_s} s); the robot's loop is 0.001"
+            )
+        if self.duration_s / self.control_dt_s > MAX_STEPS:
+            raise ConfigError(
+                f"timing.duration_s: {self.duration_s} s is more than {MAX_STEPS} control steps "
+                f"of {self.control_dt_s} s; shorten it"
+            )
         if self.substeps < 1:
             raise ConfigError(f"timing.substeps: must be >= 1, got {self.substeps}")
 
@@ -74,10 +91,8 @@ class TargetSpec:
             raise ConfigError(f"target.kind: unknown {self.kind!r}; choose one of {TARGET_KINDS}")
         _range("target.distance_m", self.distance_m)
         for f in ("move_time_s", "frequency_hz"):
-            if not getattr(self, f) > 0:
-                raise ConfigError(f"target.{f}: must be > 0, got {getattr(self, f)}")
-        if not self.radius_m >= 0:
-            raise ConfigError(f"target.radius_m: must be >= 0, got {self.radius_m}")
+            _number(f"target.{f}", getattr(self, f))
+        _number("target.radius_m", self.radius_m, strict=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +126,11 @@ class WrenchSpec:
     force_N: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_Nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def __post_init__(self):
+        for f in ("force_N", "torque_Nm"):
+            if not np.all(np.isfinite(getattr(self, f))):
+                raise ConfigError(f"wrench.{f}: must be finite, got {list(getattr(self, f))}")
+
 
 @dataclasses.dataclass(frozen=True)
 class RandomizationSpec:
@@ -133,8 +153,7 @@ class RandomizationSpec:
         _range("randomization.joint_damping_scale", self.joint_damping_scale)
         _range("randomization.joint_friction_Nm", self.joint_friction_Nm)
         for f in ("payload_com_m", "initial_offset_rad"):
-            if not getattr(self, f) >= 0:
-                raise ConfigError(f"randomization.{f}: must be >= 0, got {getattr(self, f)}")
+            _number(f"randomization.{f}", getattr(self, f), strict=False)
 
     # static switches: a randomization whose range is its neutral value is not simulated
     @property
@@ -168,11 +187,13 @@ class SensingSpec:
         if a < 0 or b < a:
             raise ConfigError(f"sensing.delay_steps: expected 0 <= low <= high, got {[a, b]}")
         for f in ("q_noise_rad", "qdot_noise_rad_s"):
-            if not getattr(self, f) >= 0:
-                raise ConfigError(f"sensing.{f}: must be >= 0, got {getattr(self, f)}")
+            _number(f"sensing.{f}", getattr(self, f), strict=False)
         r = self.torque_rate_limit_Nm_per_s
-        if r is not None and not r > 0:
-            raise ConfigError(f"sensing.torque_rate_limit_Nm_per_s: must be > 0 or null, got {r}")
+        if r is not None and not (np.isfinite(r) and r > 0):
+            raise ConfigError(
+                f"sensing.torque_rate_limit_Nm_per_s: must be a finite number > 0, or null for "
+                f"no limit, got {r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,8 +216,7 @@ class EpisodeSpec:
 
     def __post_init__(self):
         for f in ("diverge_error_m", "settle_band_m"):
-            if not getattr(self, f) > 0:
-                raise ConfigError(f"{f}: must be > 0, got {getattr(self, f)}")
+            _number(f, getattr(self, f))
 
     @staticmethod
     def from_yaml(path: str | Path) -> EpisodeSpec:

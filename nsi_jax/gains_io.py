@@ -58,6 +58,7 @@ _TOP_KEYS = (FORMAT_KEY, "robot", "task", "nullspace", "meta")
 _TASK_KEYS = ("stiffness", "damping_mode", "damping")
 _TASK_DIAG_KEYS = ("translational_N_per_m", "rotational_Nm_per_rad")
 _NULL_KEYS = ("stiffness_Nm_per_rad", "damping_mode", "damping")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -226,6 +227,8 @@ def _numbers(value: Any, where: str) -> np.ndarray:
         raise ConfigError(f"{where}: rows have different lengths") from None
     if not np.all(np.isfinite(a)):
         raise ConfigError(f"{where}: values must be finite (no .nan / .inf), got {a.tolist()}")
+    if np.any(np.abs(a) > _FLOAT32_MAX):  # the gains are float32 on the device
+        raise ConfigError(f"{where}: values must be below {_FLOAT32_MAX:.3g}, got {a.tolist()}")
     return a
 
 

@@ -124,6 +124,7 @@ def heldout_setup(
     provenance: Mapping[str, Any], episodes: int | None = None, seed: int | None = None
 ) -> HeldOut:
     """The recorded run's held-out set; ``episodes``/``seed`` override it."""
+    check_provenance(provenance)
     spec = obj.DEFAULT_SPEC
     if provenance.get("spec"):
         try:
@@ -132,13 +133,17 @@ def heldout_setup(
             raise ConfigError(f"provenance 'spec': {e}") from e
     objective = obj.ObjectiveSpec()
     if provenance.get("objective"):
-        objective = obj.ObjectiveSpec.from_dict(provenance["objective"])
+        try:
+            objective = obj.ObjectiveSpec.from_dict(provenance["objective"])
+        except ConfigError as e:
+            raise ConfigError(f"provenance 'objective': {e}") from e
     settings = provenance.get("settings") or {}
     from .tuner import TuneSettings  # the tuner's defaults and held-out seed rule
 
-    tune = TuneSettings(seed=int(settings.get("seed", 0)))
-    rec_seed = provenance.get("heldout_seed", tune.heldout_seed)
-    rec_episodes = int(settings.get("heldout", tune.heldout))
+    tune = TuneSettings(seed=settings.get("seed") or 0)
+    rec_seed = provenance.get("heldout_seed")
+    rec_seed = tune.heldout_seed if rec_seed is None else rec_seed
+    rec_episodes = settings.get("heldout") or tune.heldout
     seed = rec_seed if seed is None else seed
     episodes = rec_episodes if episodes is None else episodes
     if episodes < 1:
@@ -147,6 +152,44 @@ def heldout_setup(
     parse_risk(risk)
     same = (int(seed), int(episodes)) == (int(rec_seed), rec_episodes)
     return HeldOut(spec, objective, risk, int(seed), int(episodes), same)
+
+
+def check_provenance(provenance: Mapping[str, Any]) -> None:
+    """The types of what :func:`heldout_setup` and :func:`compare` read of a tune's record
+    (the canonical ``meta``); absent keys take the tuning defaults. ConfigError names the key."""
+
+    def bad(key: str, what: str, v: Any) -> ConfigError:
+        return ConfigError(
+            f"provenance '{key}': expected {what}, got {v!r}; re-run the tune or remove the key"
+        )
+
+    def mapping(key: str, v: Any) -> Mapping:
+        if v is not None and not isinstance(v, Mapping):
+            raise bad(key, "a mapping", v)
+        return v or {}
+
+    def integer(key: str, v: Any) -> None:
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise bad(key, "an integer", v)
+
+    mapping("spec", provenance.get("spec"))
+    mapping("objective", provenance.get("objective"))
+    settings = mapping("settings", provenance.get("settings"))
+    for k in ("seed", "heldout"):
+        integer(f"settings.{k}", settings.get(k))
+    if settings.get("heldout") is not None and settings["heldout"] < 1:
+        raise bad("settings.heldout", "a number of episodes >= 1", settings["heldout"])
+    integer("heldout_seed", provenance.get("heldout_seed"))
+    risk = provenance.get("risk")
+    if risk is not None and not isinstance(risk, str):
+        raise bad("risk", "a risk measure like 'mean' or 'cvar:0.1'", risk)
+    heldout = mapping("heldout", provenance.get("heldout"))
+    for side in ("before", "after"):
+        for k, v in mapping(f"heldout.{side}", heldout.get(side)).items():
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise bad(f"heldout.{side}.{k}", "a number", v)
+            if v is not None and not math.isfinite(v):
+                raise bad(f"heldout.{side}.{k}", "a finite number", v)
 
 
 def _problem(robot: Robot, src: CheckSource, ho: HeldOut) -> obj.Problem:
@@ -406,7 +449,8 @@ def conversion_cost(meta: Mapping[str, Any], rsg, robot: Robot) -> list[str]:
     under that family's law on the tune's held-out set (from the canonical file's ``meta``),
     beside the tuned figures recorded there. Lines for the export's header and stderr; none
     without a recorded held-out set (gains not from a tune)."""
-    recorded = (meta.get("heldout") or {}).get("after") if isinstance(meta, Mapping) else None
+    check_provenance(meta)
+    recorded = (meta.get("heldout") or {}).get("after")
     if not isinstance(recorded, Mapping) or "loss" not in recorded:
         return []
     src = CheckSource(

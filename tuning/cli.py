@@ -173,7 +173,6 @@ def _tune(args: argparse.Namespace) -> int:
     t_process = time.perf_counter()
 
     import jax
-    import yaml
 
     import nsi_jax
     from nsi_jax.errors import ConfigError
@@ -197,9 +196,8 @@ def _tune(args: argparse.Namespace) -> int:
     objective = obj.ObjectiveSpec()
     if args.objective is not None:
         try:
-            data = yaml.safe_load(Path(args.objective).read_text()) or {}
-            objective = obj.ObjectiveSpec.from_dict(data.get("objective", data))
-        except (ConfigError, yaml.YAMLError, AttributeError) as e:
+            objective = obj.ObjectiveSpec.from_yaml(args.objective)
+        except ConfigError as e:
             raise ConfigError(f"--objective: {e}") from e
     frozen = tuple(g.strip() for g in args.freeze.split(",") if g.strip())
     family = getattr(args, "family", None)

@@ -98,6 +98,32 @@ class ObjectiveSpec:
     def from_dict(data: dict) -> ObjectiveSpec:
         return from_dict(ObjectiveSpec, data, where="objective")
 
+    @staticmethod
+    def from_yaml(path) -> ObjectiveSpec:
+        """The weights of a YAML file: the keys at the top, or under ``objective:`` (then
+        alone); an empty file gives the defaults. ConfigError names the file and the key."""
+        from collections.abc import Mapping
+
+        from nsi_jax.gains_io import read_yaml
+
+        data = read_yaml(path, "objective file") or {}
+        if isinstance(data, Mapping) and "objective" in data:
+            if len(data) > 1:
+                others = sorted(str(k) for k in data if k != "objective")
+                raise ConfigError(
+                    f"{path}: unknown key(s) {others} beside 'objective'; put every weight "
+                    "under objective:"
+                )
+            data = data["objective"]
+            if data is not None and not isinstance(data, Mapping):
+                raise ConfigError(f"{path}: objective: expected a mapping of weights and scales")
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: expected a mapping of objective weights and scales")
+        try:
+            return ObjectiveSpec.from_dict(dict(data or {}))
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from e
+
     def to_dict(self) -> dict:
         return to_dict(self)
 

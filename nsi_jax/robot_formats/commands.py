@@ -48,8 +48,9 @@ def _read_canonical(path: Path) -> dict:
 def margin_lines(margins) -> list[str]:
     """Header lines for the robustness margins ``nsi-jax check --record`` stored in the
     canonical file's ``meta.margins`` (none if absent)."""
-    if not isinstance(margins, Mapping):
+    if margins is None:
         return []
+    _check_margins(margins)
     lim = margins.get("peak_limit_mm")
     crit = f"peak position error <= {lim:g} mm, no divergence" if lim is not None else ""
     if not margins.get("nominal_passes", False):
@@ -62,6 +63,42 @@ def margin_lines(margins) -> list[str]:
         f"  payload: {margins.get('payload_kg'):.2f} kg"
         f"{limit(margins.get('payload_at_search_limit'))}",
     ]
+
+
+def _check_margins(margins) -> None:
+    """The types of ``meta.margins`` as ``nsi-jax check --record`` writes them."""
+    import math
+
+    def fail(key: str, what: str) -> ConfigError:
+        return ConfigError(
+            f"meta.margins.{key}: expected {what}, got {margins.get(key)!r}; re-run "
+            "`nsi-jax check --record` or remove meta.margins"
+        )
+
+    if not isinstance(margins, Mapping):
+        raise ConfigError(
+            f"meta.margins: expected the mapping `nsi-jax check --record` writes, got {margins!r}"
+        )
+
+    def number(key: str, integer: bool = False, optional: bool = False) -> None:
+        v = margins.get(key)
+        if v is None and optional:
+            return
+        kind = int if integer else (int, float)
+        if isinstance(v, bool) or not isinstance(v, kind) or not math.isfinite(v):
+            raise fail(key, "an integer" if integer else "a finite number")
+
+    if not isinstance(margins.get("nominal_passes"), bool):
+        raise fail("nominal_passes", "true or false")
+    number("peak_limit_mm", optional=True)
+    if margins["nominal_passes"]:
+        number("episodes", integer=True, optional=True)
+        number("extra_delay_steps", integer=True)
+        number("extra_delay_ms")
+        number("payload_kg")
+        for key in ("extra_delay_at_search_limit", "payload_at_search_limit"):
+            if not isinstance(margins.get(key, False), bool):
+                raise fail(key, "true or false")
 
 
 def with_ros_names(robot, args: argparse.Namespace):
