@@ -5,9 +5,9 @@ option or key, no traceback, nothing written.
 Deterministic (no random draws: every key gets every kind of bad value, in a fixed order). Each
 case starts from a known-good file or command line and changes ONE thing: the value of one key
 (wrong type, non-finite, negative, zero, huge, wrong length), one key removed or one unknown key
-added, or the whole file (empty, not YAML, not UTF-8, a folder, missing). The option list comes
-from the argparse parser itself, so a new option is fuzzed (and must be classified in
-:data:`OPTION_VALUES`) without editing this file's case lists.
+added, or the whole file (empty, not YAML, not UTF-8, a folder, missing). Covered so far: the
+EpisodeSpec (``simulate --spec``), the objective (``tune --objective``), canonical gains
+(``simulate --gains``, ``export``, ``check``, with the ``meta`` they read).
 
 Nothing slow may run: ``engine.simulate``, ``tuning.objective.make_problem`` and
 ``tuning.check.evaluate`` are replaced by a trap that raises :class:`_Reached`; a bad value
