@@ -14,7 +14,9 @@ Nothing slow may run: ``engine.simulate``, ``tuning.objective.make_problem`` and
 that gets that far was not refused before the compile and fails its case. The known-good
 baselines reach the trap (that shows the harness feeds the commands valid input).
 
-A change that is not an error by design is listed in ``ACCEPTED`` with the reason.
+A change that is not an error by design is returned, with its reason, by the ``_*_accepted``
+rules; such a case must then run cleanly (exit 0 or reach the trap), and a refusal there
+fails too, so the rules cannot go stale.
 """
 
 from __future__ import annotations
