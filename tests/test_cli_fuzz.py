@@ -461,6 +461,13 @@ def _meta_accepted(path: tuple, label: str, original=None) -> str | None:
         optional = False
     if optional:
         return "every part of meta is optional provenance (unknown keys are kept, not read)"
+    if (
+        label in ("nan", "inf", "-inf")
+        and path[:1] == ("heldout",)
+        and key != "loss"
+        and isinstance(original, float)
+    ):
+        return "a recorded figure may be NaN (no settling window: shown as n/a); not the loss"
     if label in _NUMERIC and _number_fits(label, original):
         if path[:1] in (("heldout",), ("margins",)):
             return "a recorded figure is shown and compared, never used as a setting"

@@ -188,7 +188,8 @@ def check_provenance(provenance: Mapping[str, Any]) -> None:
         for k, v in mapping(f"heldout.{side}", heldout.get(side)).items():
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
                 raise bad(f"heldout.{side}.{k}", "a number", v)
-            if v is not None and not math.isfinite(v):
+            # a recorded figure may be NaN (e.g. no settling window: shown as n/a), not the loss
+            if k == "loss" and v is not None and not math.isfinite(v):
                 raise bad(f"heldout.{side}.{k}", "a finite number", v)
 
 
