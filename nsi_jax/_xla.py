@@ -1,7 +1,8 @@
 """Make MJX fast on CPU: the XLA flags that have to be set before jax creates its CPU backend.
 
 With jax >= 0.7.1, XLA's newer CPU fusion emitters make MJX 100-600x slower on CPU
-(see ``shared/design/performance.md``). ``--xla_cpu_use_fusion_emitters=false`` restores the
+(measured here: one batch-64 ``vmap(mjx.kinematics)`` 842 ms vs 1.46 ms with the flag; the same
+regression is reported upstream). ``--xla_cpu_use_fusion_emitters=false`` restores the
 old code path. XLA reads ``XLA_FLAGS`` once, when the first backend is created, so the flag is
 added at ``import nsi_jax`` time; if jax's backend already exists without it, a warning says how
 to fix that.

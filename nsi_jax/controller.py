@@ -1,4 +1,4 @@
-"""The null-space Cartesian impedance law (math.md, seed sections 1-3).
+"""The null-space Cartesian impedance law (Ott 2008; the README's "Concepts").
 
     τ = g + Jᵀ F_imp + P τ₀
     F_imp = −K_d x̃ − D_d (ẋ − ẋ_d) [+ Λ ẍ_d + μ ẋ_d]          (feedforward, optional)

@@ -1,4 +1,4 @@
-"""Damping design (math.md, "Damping design").
+"""Damping design: damping matrices from stiffness, inertia and damping ratios.
 
 Three ways to get a damping matrix D from a stiffness K (all pure, one arm, any dimension k):
 

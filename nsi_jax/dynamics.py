@@ -171,7 +171,7 @@ def terms(
 def coriolis_times(
     robot: Robot, data: mjx.Data, v: jax.Array, model: mjx.Model | None = None
 ) -> jax.Array:
-    """(n,) ``C(q, q̇) v`` for a vector v other than q̇, Christoffel form (math.md).
+    """(n,) ``C(q, q̇) v`` for a vector v other than q̇, Christoffel form (C_ij = Σ_k Γ_ijk q̇_k).
 
     ``C(q, q̇) v = ¼ [h(q̇ + v) − h(q̇ − v)]`` with ``h(u) = C(q, u) u`` from two velocity-only
     RNE passes (gravity cancels in the difference). This C keeps ``Ṁ − 2C`` skew-symmetric.

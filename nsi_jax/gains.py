@@ -5,7 +5,8 @@ translational block [N/m], rotational block [Nm/rad], coupling blocks [N/rad]. N
 stiffness [Nm/rad] per joint (N/m for slide joints). Damping is either absolute
 ([N s/m], [Nm s/rad]) or a damping ratio ξ (dimensionless), by the static ``*_damping`` mode:
 
-* ``"inertia"``: ξ relative to the actual inertia (double diagonalization, math.md), per step;
+* ``"inertia"``: ξ relative to the actual inertia (double diagonalization,
+  :mod:`nsi_jax.damping`), per step;
   task space with Λ = (J M⁻¹ Jᵀ)⁻¹, null space with the joint inertia M.
 * ``"unit_mass"``: ``D = 2 ξ √K`` per axis (the Franka examples' convention).
 * ``"absolute"``: ``D_*`` holds the damping matrix itself.

@@ -1,4 +1,4 @@
-"""Null-space bases and projectors for a redundant arm (math.md, "Null-space basis Z").
+"""Null-space bases Z (J Zᵀ = 0) and projectors for a redundant arm.
 
 Everything here is written for ONE unbatched arm; batch with ``jax.vmap``. Shapes use
 m = 6 task rows (any m works), n joints and redundancy r = n − m.
@@ -344,8 +344,8 @@ def _minors_stacked_det(A: jax.Array) -> jax.Array:
 
 
 def _minors_separate_det(A: jax.Array) -> jax.Array:
-    """Same by m+1 separate ``jnp.delete`` + ``jnp.linalg.det`` calls (the slow baseline of
-    performance.md; kept for the benchmark only)."""
+    """Same by m+1 separate ``jnp.delete`` + ``jnp.linalg.det`` calls (the slow baseline
+    measured at batch 1024; kept for the benchmark only)."""
     m = A.shape[0]
     return jnp.stack([jnp.linalg.det(jnp.delete(A, i, axis=1)) for i in range(m + 1)])
 
@@ -361,7 +361,7 @@ def _cofactors_lu_adjugate(A: jax.Array) -> jax.Array:
 
 
 def basis_cofactor(J: jax.Array, method: str = "expansion") -> jax.Array:
-    """Cofactor null-space basis for one redundant degree of freedom (math.md, Z basis 1).
+    """Cofactor null-space basis for one redundant degree of freedom (the source's Z basis 1).
 
     ``z_i = (−1)^{n+i} det(J_i)``, i = 1..n (1-based), J_i = J without column i. Then
     ``det([J; w]) = w·z`` for every row w, hence ``J zᵀ = 0``, and ``‖z‖² = det(J Jᵀ)``
@@ -436,9 +436,9 @@ def basis_partitioned(J: jax.Array, cols: tuple[int, ...] | None = None) -> jax.
     With the static column split ``J = [J_m J_r]`` (J_m: the m "main" columns, J_r: the r
     redundant columns ``cols``), ``J Zᵀ = J_m (−J_m⁻¹ J_r) + J_r = 0``. Computed with one linear
     solve ``X = J_m⁻¹ J_r`` (LU), Z_main = −Xᵀ. The seed's ``J_m⁻¹`` in place of ``J_m⁻ᵀ`` is a
-    typo (math.md). The choice of ``cols`` is discrete: keep it fixed per robot so it does not
-    switch inside a rollout, and pick it so that J_m stays invertible over the workspace; Z
-    blows up where J_m is singular (use :func:`basis_partitioned_scaled` there).
+    typo of the source document. The choice of ``cols`` is discrete: keep it fixed per robot so
+    it does not switch inside a rollout, and pick it so that J_m stays invertible over the
+    workspace; Z blows up where J_m is singular (use :func:`basis_partitioned_scaled` there).
 
     Args:
       J: task Jacobian, shape (m, n), n ≥ m.

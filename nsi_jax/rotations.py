@@ -1,4 +1,4 @@
-"""Rotation errors with safe gradients (math.md, "Task error").
+"""Rotation errors with safe gradients (the task error's orientation part).
 
 All functions take ONE unbatched rotation (batch with ``jax.vmap``) and work in float32 and
 float64. Quaternions are ``(w, x, y, z)`` (scalar first), unit norm.

@@ -11,10 +11,10 @@ carry J is updated from P every step (µs per environment-step), plus first-call
 run) times of P₃ and of its gradient.
 
 Many separate small LAPACK calls inside a large vmapped computation can hang the XLA CPU
-runtime (performance.md; here: the gradient of the separate delete+det cofactors at batch
-1024 sleeps forever in a futex). A hang cannot be interrupted inside a process, so each
-variant is measured in its own child process (spawned one after another, never two at once),
-and a measurement that does not finish within ``--timeout`` seconds is reported as hung and
+runtime (seen in this project's measurements; here: the gradient of the separate
+delete+det cofactors at batch 1024 sleeps forever in a futex). A hang cannot be interrupted
+inside a process, so each variant is measured in its own child process (spawned one after
+another, never two at once), and a measurement that does not finish within ``--timeout`` seconds is reported as hung and
 retried at ``--fallback-batch``.
 """
 
