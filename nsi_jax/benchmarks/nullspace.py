@@ -14,8 +14,8 @@ Many separate small LAPACK calls inside a large vmapped computation can hang the
 runtime (seen in this project's measurements; here: the gradient of the separate
 delete+det cofactors at batch 1024 sleeps forever in a futex). A hang cannot be interrupted
 inside a process, so each variant is measured in its own child process (spawned one after
-another, never two at once), and a measurement that does not finish within ``--timeout`` seconds is reported as hung and
-retried at ``--fallback-batch``.
+another, never two at once), and a measurement that does not finish within ``--timeout``
+seconds is reported as hung and retried at ``--fallback-batch``.
 """
 
 from __future__ import annotations
