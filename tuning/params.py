@@ -240,8 +240,8 @@ class Parameterization:
             b.update(_family_bounds(robot, family))
         lo, hi = b["rotational_stiffness_Nm_per_rad"]
         floor = min_rotational * (2.0 if family == "franka_ros2" else 1.0)
-        if 0 <= lo < floor:  # (invalid bounds are refused below, as given)
-            b["rotational_stiffness_Nm_per_rad"] = (min(floor, hi), hi)
+        if 0 <= lo < floor < hi:  # (invalid bounds are refused below, as given)
+            b["rotational_stiffness_Nm_per_rad"] = (floor, hi)
         if family is not None:
             task_damping = null_damping = "unit_mass"
             if family == "cartesian_impedance_controller":
