@@ -11,6 +11,7 @@ other joints held, contacts off); ``Robot.report`` records what was done.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -230,7 +231,9 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:
 
 def _load_metadata(path: Path) -> dict[str, Any]:
     try:
-        meta = yaml.safe_load(path.read_text())
+        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise RobotModelError(f"'{path}' is not UTF-8 text ({e.reason}); save it as UTF-8") from e
     except yaml.YAMLError as e:
         raise RobotModelError(f"'{path}' is not valid YAML: {e}") from e
     if not isinstance(meta, dict):
@@ -244,6 +247,7 @@ def _load_metadata(path: Path) -> dict[str, Any]:
         raise RobotModelError(f"'{path}': required key 'model' is missing")
     if "ee_site" not in meta and "ee" not in meta:
         raise RobotModelError(f"'{path}': required key 'ee' (a site or body) is missing")
+    _check_metadata_types(meta, path)
     bounds = meta.get("gain_bounds") or {}
     unknown = set(bounds) - _GAIN_BOUND_KEYS
     if unknown:
@@ -251,7 +255,58 @@ def _load_metadata(path: Path) -> dict[str, Any]:
             f"'{path}': unknown gain_bounds key(s) {sorted(unknown)}; "
             f"allowed: {sorted(_GAIN_BOUND_KEYS)}"
         )
+    for key, lohi in bounds.items():
+        ok = isinstance(lohi, list | tuple) and len(lohi) == 2 and all(_is_real(x) for x in lohi)
+        if not ok or not (0 <= lohi[0] < lohi[1] < math.inf):
+            raise RobotModelError(
+                f"'{path}': gain_bounds.{key} must be [low, high] with 0 <= low < high, "
+                f"finite numbers, got {lohi!r}"
+            )
     return meta
+
+
+def _is_real(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+_STRING_KEYS = ("name", "description", "model", "ee_site", "ee")
+_LIST_KEYS = ("q0_rad", "torque_limits_Nm", "velocity_limits_rad_s")
+
+
+def _check_metadata_types(meta: Mapping[str, Any], path: Path) -> None:
+    """The type of every robot.yaml key (values are checked where they are used)."""
+    for key in _STRING_KEYS:
+        if key in meta and not (isinstance(meta[key], str) and meta[key]):
+            raise RobotModelError(
+                f"'{path}': '{key}' must be a non-empty string, got {meta[key]!r}"
+            )
+    for key in _LIST_KEYS:
+        v = meta.get(key)
+        if v is not None and not (isinstance(v, list) and all(_is_real(x) for x in v)):
+            raise RobotModelError(
+                f"'{path}': '{key}' must be a list of finite numbers (one per joint), got {v!r}"
+            )
+    if "contacts" in meta and not isinstance(meta["contacts"], bool):
+        raise RobotModelError(
+            f"'{path}': 'contacts' must be true or false, got {meta['contacts']!r}"
+        )
+    if meta.get("gain_bounds") is not None and not isinstance(meta["gain_bounds"], dict):
+        raise RobotModelError(
+            f"'{path}': 'gain_bounds' must be a mapping, got {meta['gain_bounds']!r}"
+        )
+    off = meta.get("ee_offset_m")
+    if off is not None and not (
+        isinstance(off, list) and len(off) == 3 and all(map(_is_real, off))
+    ):
+        raise RobotModelError(f"'{path}': 'ee_offset_m' must be [x, y, z] in metres, got {off!r}")
+    joints = meta.get("joints")
+    if joints is not None and not (
+        isinstance(joints, list) and all(isinstance(j, str) for j in joints)
+    ):
+        raise RobotModelError(f"'{path}': 'joints' must be a list of joint names, got {joints!r}")
+    src = meta.get("sources")
+    if src is not None and not (isinstance(src, list) and all(isinstance(x, str) for x in src)):
+        raise RobotModelError(f"'{path}': 'sources' must be a list of strings, got {src!r}")
 
 
 def _vector(meta: Mapping[str, Any], key: str, n: int, where: Path) -> np.ndarray | None:
