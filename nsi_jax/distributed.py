@@ -35,6 +35,7 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import math
 import os
 import re
 import threading
@@ -86,7 +87,7 @@ class ProcessSpec:
             raise ConfigError(f"--num-processes: must be >= 1, got {n}")
         if i is not None and (i < 0 or (n is not None and i >= n)):
             raise ConfigError(f"--process-id: must be in [0, {n}) for {n} processes, got {i}")
-        if not self.timeout_s > 0:
+        if not (self.timeout_s > 0 and math.isfinite(self.timeout_s)):
             raise ConfigError(f"--distributed-timeout: must be > 0 seconds, got {self.timeout_s}")
 
 
@@ -137,9 +138,11 @@ def spec_from_args(args: argparse.Namespace) -> ProcessSpec | None:
                 "--num-processes/--process-id: also pass --coordinator HOST:PORT (process 0's "
                 "address)"
             )
+    timeout = getattr(args, "distributed_timeout", DEFAULT_TIMEOUT_S)
+    if not (math.isfinite(timeout) and timeout > 0):  # checked alone too: one process ignores it
+        raise ConfigError(f"--distributed-timeout: must be > 0 seconds, got {timeout}")
     if coordinator is None:
         return None
-    timeout = getattr(args, "distributed_timeout", DEFAULT_TIMEOUT_S)
     spec = ProcessSpec(coordinator, n, i, timeout)
     return None if spec.num_processes == 1 else spec
 

@@ -499,3 +499,43 @@ def test_fuzz_gains_export_and_check(tmp_path, capsys, trapped):
     group_of_run["now"] = "check"
     fuzz_file(fz, "gains (check)", good, chk, _gains_accepted)
     fz.check()
+
+
+# -- every option that takes a number, from the parser itself ------------------------------------
+
+_NUMBER_BAD = (("text", "abc"), ("nan", "nan"), ("inf", "inf"), ("-inf", "-inf"))
+
+
+def _numeric_options(command: str) -> list[tuple[str, type]]:
+    """(option, int | float) of every option of ``command`` that argparse converts to a
+    number (new options are fuzzed without editing this test)."""
+    import argparse
+
+    from nsi_jax import cli as base
+
+    parser = base.build_parser(extend=cli._extend)
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    out = []
+    for action in sub.choices[command]._actions:
+        if action.option_strings and action.type in (int, float) and action.nargs in (None, 1):
+            out.append((action.option_strings[0], action.type))
+    return out
+
+
+@pytest.mark.parametrize("command", ["simulate", "tune", "check"])
+def test_fuzz_numeric_options(tmp_path, capsys, trapped, command):
+    """Text, NaN and infinities for every numeric option: refused in one line naming it (an
+    int option refuses all four at parse time; a float option must refuse them itself)."""
+    fz = Fuzz(capsys, tmp_path)
+    good = _dump(tmp_path / "good.yaml", _gains_doc(meta=True))
+    base = {
+        "simulate": ["simulate", *NO_SLOW, "--episodes", "2", "--out", str(fz.work / "run")],
+        "tune": ["tune", *NO_SLOW, "--out", str(fz.work / "run")],
+        "check": ["check", str(good), "--no-cache"],
+    }[command]
+    options = _numeric_options(command)
+    assert len(options) >= 3, options  # the walk found the parser's options
+    for option, _kind in options:
+        for label, value in _NUMBER_BAD:
+            fz.case(command, f"{option} {label}", [*base, option, value], (option,))
+    fz.check()

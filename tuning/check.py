@@ -314,8 +314,11 @@ class MarginSettings:
             raise ConfigError(f"--peak-limit-mm: must be > 0, got {1e3 * self.peak_limit_m}")
         if self.max_extra_delay_steps < 0:
             raise ConfigError("--max-extra-delay: must be >= 0")
-        if not self.max_payload_kg >= 0 or not self.payload_resolution_kg > 0:
-            raise ConfigError("--max-payload-kg: must be >= 0 (resolution > 0)")
+        if not (0 <= self.max_payload_kg < math.inf) or not self.payload_resolution_kg > 0:
+            raise ConfigError(
+                f"--max-payload-kg: must be a finite number >= 0 (resolution > 0), got "
+                f"{self.max_payload_kg}"
+            )
 
 
 def stress_spec(spec: EpisodeSpec, settings: MarginSettings) -> EpisodeSpec:
