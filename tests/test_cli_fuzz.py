@@ -539,3 +539,56 @@ def test_fuzz_numeric_options(tmp_path, capsys, trapped, command):
         for label, value in _NUMBER_BAD:
             fz.case(command, f"{option} {label}", [*base, option, value], (option,))
     fz.check()
+
+
+# -- robot-side files: every key of an exported file, for each controller ------------------------
+
+_SIDE_BAD = (
+    ("string", "not-a-value"),
+    ("list", [1.0, 2.0, 3.0, 4.0, 5.0]),
+    ("dict", {"a": 1.0}),
+    ("null", None),
+    ("nan", math.nan),
+    ("inf", math.inf),
+)
+
+
+@pytest.mark.parametrize("family", ["franka_ros2", "crisp", "cartesian_impedance_controller"])
+def test_fuzz_robot_side_files(tmp_path, capsys, family):
+    """Each numeric key of an exported file (default gains, the Panda) replaced by values of the
+    wrong type, NaN or infinity, one key unknown, each stiffness removed: ``import`` refuses
+    every case in one line naming the key, and writes nothing. (The controller would refuse to
+    load the first ones and ignore an unknown key; a removed stiffness it would take at its
+    declared default, which import refuses instead: a file that does not state its gains.)"""
+    import nsi_jax
+    from nsi_jax import robot_formats as rf
+    from nsi_jax.robot_formats import common
+
+    panda = nsi_jax.load_robot("panda")
+    fz = Fuzz(capsys, tmp_path)
+    gains = nsi_jax.Gains.diagonal(panda.n, task_damping="unit_mass", null_damping="unit_mass")
+    rsg, ch, _ = rf.convert(gains, panda, family)
+    good_path = tmp_path / "good.yaml"
+    rf.write(good_path, rsg, panda, prior_changes=ch)
+    ((name, entry),) = yaml.safe_load(good_path.read_text()).items()
+    flat = common.flatten(entry["ros__parameters"], "good")
+    out = fz.work / "canonical.yaml"
+
+    def argv(params) -> list[str]:
+        p = fz.inputs / "side.yaml"
+        p.parent.mkdir(exist_ok=True)
+        p.write_text(yaml.safe_dump({name: {"ros__parameters": params}}))
+        return ["import", str(p), "--format", family, "-o", str(out)]
+
+    fz.case("baseline", family, argv(flat), (), ok="good")
+    for key, value in flat.items():
+        if isinstance(value, bool) or not isinstance(value, float):
+            continue  # names and flags: their declared types are checked the same way
+        for label, bad in _SIDE_BAD:
+            fz.case(family, f"{key} {label}", argv({**flat, key: bad}), (key,))
+    for key in rf.format_module(family).STIFFNESS_KEYS if family != "franka_ros2" else (
+        "translational_stiffness", "rotational_stiffness", "nullspace_stiffness"
+    ):  # fmt: skip
+        fz.case(family, f"{key} removed", argv({k: v for k, v in flat.items() if k != key}), (key,))
+    fz.case(family, "unknown key", argv({**flat, "no_such_gain": 1.0}), ("no_such_gain",))
+    fz.check()
