@@ -239,17 +239,6 @@ def _complete(robot, params: dict, notes: list[str]) -> dict:
     return out
 
 
-def required_missing(params: dict) -> list[str]:
-    """Declared keys without a default that ``params`` lacks (the file needs merging)."""
-    return [k for k in ("joints", "end_effector_frame") if k not in params]
-
-
-def rel_ok(a, b) -> bool:
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    den = np.where(np.abs(b) > 0, np.abs(b), 1.0)
-    return bool(np.all(np.abs(a - b) / den <= 1e-6))
-
-
 def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
     """crisp parameters of the law options (:data:`nsi_jax.families.OPTIONS`)."""
     out: dict = {}
