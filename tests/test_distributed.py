@@ -163,28 +163,8 @@ def test_cli_simulate_on_two_processes_process_0_writes(runs, tmp_path):
 
     spec_file = tmp_path / "spec.yaml"
     spec_file.write_text(yaml.safe_dump(episode_spec().to_dict()))
-    coordinator = f"127.0.0.1:{_free_port()}"
-    procs = []
-    for i in (0, 1):
-        args = _python_module(
-            "simulate",
-            "--spec",
-            str(spec_file),
-            "--episodes",
-            "4",
-            "--chunk-size",
-            "4",
-            "--no-progress",
-            "--out",
-            str(tmp_path / f"out{i}"),
-            "--coordinator",
-            coordinator,
-            "--num-processes",
-            "2",
-            "--process-id",
-            str(i),
-        )
-        procs.append(_start(args, tmp_path / f"cli{i}.log"))
+    command = ["simulate", "--spec", str(spec_file), "--episodes", "4", "--chunk-size", "4"]
+    procs = _two([*command, "--no-progress"], tmp_path, ("out0", "out1"), "cli")
     rcs = _wait(procs)
     assert rcs == [0, 0], _tails(procs)
     assert not (tmp_path / "out1").exists()
