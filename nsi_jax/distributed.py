@@ -246,7 +246,8 @@ _CHILD_ENV = "NSI_JAX_DISTRIBUTED_STATUS"  # set in the child: the file its acti
 _ACTIVITY = {"context": "", "doing": "start-up"}
 # JAX's fatal output when the coordination service stops this process: its glog lines (and
 # what follows them) are held back while the child runs, and dropped if it was stopped so
-_GLOG_LINE = re.compile(rb"^[EF]\d{4} \d\d:\d\d:\d\d")
+# the head of one of JAX's (absl) error or fatal log lines: "F1221 23:28:00.735574    6444 "
+_GLOG_START = re.compile(rb"[EF]\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ ")
 # what the service logs when a peer is gone (this process may then fail on its own first,
 # e.g. a barrier that the service failed: the parent still names the peer)
 _PEER_GONE = re.compile(
@@ -317,7 +318,7 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
     child = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda sig, frame: child.send_signal(sig))
-    held, told = _relay(child.stderr, sys.stderr.buffer)
+    held, told, mid_line = _relay(child.stderr, sys.stderr.buffer)
     rc = child.wait()
     try:
         with open(status) as f:
@@ -339,18 +340,20 @@ def supervise(spec: ProcessSpec, after_failure: Callable[[], str] | None = None)
         if after_failure is not None:
             with contextlib.suppress(Exception):
                 line += f"; {after_failure()}"
-        print(f"nsi-jax: error: {line}", file=sys.stderr, flush=True)
+        # a progress bar's last update has no newline: the error line starts a line of its own
+        print(f"{chr(10) if mid_line else ''}nsi-jax: error: {line}", file=sys.stderr, flush=True)
         os._exit(2)
     sys.stderr.buffer.write(held)
     sys.stderr.flush()
     os._exit(rc)
 
 
-def _relay(src, dst) -> tuple[bytes, bool]:
+def _relay(src, dst) -> tuple[bytes, bool, bool]:
     """Copy ``src`` to ``dst`` as it comes (progress bars too), holding back everything from
-    the first of JAX's error or fatal log lines on; returns what was held, and whether a line
-    ``nsi-jax: error: ...`` went through."""
-    held, partial, told = bytearray(), b"", False
+    the first of JAX's error or fatal log lines on; returns what was held, whether a line
+    ``nsi-jax: error: ...`` went through, and whether ``dst`` was left mid-line (a progress
+    bar's update written without its newline)."""
+    held, partial, told, mid_line = bytearray(), b"", False, False
     while chunk := os.read(src.fileno(), 65536):
         if held:
             held += chunk
@@ -358,17 +361,22 @@ def _relay(src, dst) -> tuple[bytes, bool]:
         lines = (partial + chunk).split(b"\n")
         partial = lines.pop()
         for i, line in enumerate(lines):
-            if _GLOG_LINE.match(line):
-                held += b"\n".join(lines[i:]) + b"\n" + partial
+            start = _GLOG_START.search(line)
+            if start:  # JAX's log from here on (it may follow a bar's update on its line)
+                if start.start():
+                    dst.write(line[: start.start()])
+                    mid_line = True
+                held += b"\n".join([line[start.start() :], *lines[i + 1 :]]) + b"\n" + partial
                 break
             dst.write(line + b"\n")
+            mid_line = False
             told = told or line.startswith(b"nsi-jax: error:")
         else:
-            if partial and not partial[:1].isupper():  # a progress bar's \r update
-                dst.write(partial)
-                partial = b""
+            if partial and not partial[:1].isupper() and not _GLOG_START.search(partial):
+                dst.write(partial)  # a progress bar's \r update
+                partial, mid_line = b"", True
         dst.flush()
-    return bytes(held) + (partial if not held else b""), told
+    return bytes(held) + (partial if not held else b""), told, mid_line
 
 
 def _peer_line(spec: ProcessSpec, log: bytes, what: str) -> str:

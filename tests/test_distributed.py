@@ -428,6 +428,26 @@ def test_relay_passes_output_through_and_holds_jaxs_fatal_log():
     os.close(w)
     out = io.BytesIO()
     with os.fdopen(r, "rb") as src:
-        held, told = distributed._relay(src, out)
+        held, told, mid_line = distributed._relay(src, out)
     assert out.getvalue() == ours + b"\nnsi-jax: error: x\n"
-    assert held == _HEARTBEAT_LOG and told
+    assert held == _HEARTBEAT_LOG and told and not mid_line
+
+
+def test_relay_says_when_a_progress_bar_left_the_line_open():
+    """JAX's fatal log right after a progress bar's update (which has no newline), arriving
+    in one read or two: the log is held back from its first character, the relay says the
+    line was left open, and the parent starts its error line on a line of its own (CI saw
+    the survivor's error line glued to the bar)."""
+    import io
+
+    bar = b"nsi-jax simulate: robot=panda\n\rsimulating:   1%|  | 2/150 [00:01<01:00]"
+    for pieces in ([bar + _HEARTBEAT_LOG], [bar, _HEARTBEAT_LOG]):
+        r, w = os.pipe()
+        out = io.BytesIO()
+        with os.fdopen(r, "rb") as src:
+            for piece in pieces:
+                os.write(w, piece)
+            os.close(w)
+            held, told, mid_line = distributed._relay(src, out)
+        assert out.getvalue() == bar and held == _HEARTBEAT_LOG, len(pieces)
+        assert mid_line and not told
