@@ -177,11 +177,15 @@ class ControllerState(NamedTuple):
       tau_cmd: (n,) last commanded torque τ − g [Nm | N] (torque-rate limit).
       D_task: (6, 6) [N s/m | Nm s/rad], D_null: (n, n) [Nm s/rad] damping matrices held
         between updates (``ControllerConfig.damping_update_steps``).
+      dtau_requested: (n,) the change of τ − g the law asked for in its last step, before
+        the rate limit and the filter [Nm | N]: how hard it pushed against the rate limit
+        (a tuning loss weighs it; the limited command has no gradient there).
     """
 
     tau_cmd: jax.Array
     D_task: jax.Array
     D_null: jax.Array
+    dtau_requested: jax.Array
 
     @staticmethod
     def zeros(robot: Robot) -> ControllerState:
@@ -190,6 +194,7 @@ class ControllerState(NamedTuple):
             tau_cmd=jnp.zeros(n, robot.dtype),
             D_task=jnp.zeros((6, 6), robot.dtype),
             D_null=jnp.zeros((n, n), robot.dtype),
+            dtau_requested=jnp.zeros(n, robot.dtype),
         )
 
 
@@ -319,7 +324,7 @@ def joint_velocity_for_feedforward(t: Terms, target: Target, config: ControllerC
     return la.spd_solve(t.M, t.J.T) @ la.spd_solve(A, target.xdot_world_ee)
 
 
-def _max_torque_step(config: ControllerConfig, dt: float) -> float | None:
+def max_torque_step(config: ControllerConfig, dt: float) -> float | None:
     """Largest change of τ − g per control step [Nm]: the tighter of the rate limit times dt
     and ``max_delta_tau_Nm``; None when neither is set."""
     steps = [s for s in (config.max_delta_tau_Nm,) if s is not None]
@@ -359,7 +364,9 @@ def law(
         tau_cmd = tau_cmd + t.c
     if config.needs_state and state is None:
         raise ConfigError(_NEEDS_STATE)
-    max_step = _max_torque_step(config, dt)
+    max_step = max_torque_step(config, dt)
+    prev = state.tau_cmd if state is not None else jnp.zeros_like(tau_cmd)
+    dtau_requested = tau_cmd - prev
     if max_step is not None:
         tau_cmd = state.tau_cmd + jnp.clip(tau_cmd - state.tau_cmd, -max_step, max_step)
     if config.torque_filter is not None:
@@ -368,7 +375,7 @@ def law(
     if config.saturate:
         lim = jnp.asarray(torque_limits, tau.dtype)
         tau = jnp.clip(tau, -lim, lim)
-    return tau, ControllerState(tau_cmd=tau_cmd, D_task=D_task, D_null=D_null)
+    return tau, ControllerState(tau_cmd, D_task, D_null, dtau_requested)
 
 
 def control(

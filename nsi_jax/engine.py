@@ -28,7 +28,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import cache, distributed, metrics, nullspace, physics, rotations
 from . import linalg as la
 from ._mjx import mjx
-from .controller import ControllerConfig, ControllerState, joint_velocity_for_feedforward, law
+from .controller import (
+    ControllerConfig,
+    ControllerState,
+    joint_velocity_for_feedforward,
+    law,
+    max_torque_step,
+)
 from .dynamics import coriolis_times, gravity_torque, terms
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .errors import ConfigError
@@ -276,6 +282,8 @@ def episode_fn(
         friction_on = spec.randomization.friction_on
         payload_on = spec.randomization.payload_on
 
+        max_step = max_torque_step(cfg, dt)
+
         def control_step(carry, step):
             state, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
@@ -345,6 +353,8 @@ def episode_fn(
                 window_end,
                 tau_commanded=tm.g + cs_new.tau_cmd if cfg.gravity_compensation else cs_new.tau_cmd,
                 torque_limits=limits,
+                dtau_requested=cs_new.dtau_requested,
+                max_torque_step=max_step,
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)

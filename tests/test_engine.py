@@ -72,6 +72,7 @@ def test_metrics_are_sane(results):
     assert np.all(np.isfinite(m.rms_pos_m)) and np.all(m.peak_pos_m >= m.rms_pos_m)
     assert np.all(m.peak_pos_m > 1e-4)  # 20-60 N pushes move the arm
     assert np.all(m.peak_tau_Nm <= np.asarray(nsi_jax.load_robot("panda").torque_limits) + 1e-3)
+    assert np.all(m.rate_limit_excess == 0.0)  # SPEC has no torque-rate limit: nothing to weigh
     env_peak = results[4].envelope[:, :, 0].max(axis=1)
     np.testing.assert_allclose(env_peak, m.peak_pos_m, rtol=1e-5)
     agg = metrics.aggregate(m)

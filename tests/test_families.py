@@ -27,7 +27,7 @@ from conftest import get_robot, random_states
 import nsi_jax
 from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target
 from nsi_jax import families as fam
-from nsi_jax.controller import _max_torque_step, law
+from nsi_jax.controller import law, max_torque_step
 
 JIT_OPTS = {"xla_backend_optimization_level": 0}
 N_STATES = 20
@@ -437,10 +437,10 @@ def test_default_config_unchanged():
     assert c.pinv_damping is None and c.coriolis_compensation is False
     assert c.max_delta_tau_Nm is None and c.error_clip == "norm"
     assert c.null_torque_limit_Nm is None and c.torque_filter is None and not c.needs_state
-    assert _max_torque_step(ControllerConfig(torque_rate_limit_Nm_per_s=1000.0), 1e-3) == 1.0
-    assert _max_torque_step(c, 1e-3) is None
+    assert max_torque_step(ControllerConfig(torque_rate_limit_Nm_per_s=1000.0), 1e-3) == 1.0
+    assert max_torque_step(c, 1e-3) is None
     both = ControllerConfig(torque_rate_limit_Nm_per_s=1000.0, max_delta_tau_Nm=0.5)
-    assert _max_torque_step(both, 1e-3) == 0.5  # the tighter one
+    assert max_torque_step(both, 1e-3) == 0.5  # the tighter one
 
 
 def test_family_config_fields():

@@ -282,12 +282,12 @@ def test_tree_structures_round_trip_as_plain_data(panda):
     same structure (dataclass static fields, dict keys, None, nested NamedTuples)."""
     from tuning.objective import EpisodeGrads, LossTerms
 
-    terms = LossTerms(*range(7))
+    terms = LossTerms(*range(8))
     trees = [
         Out(1, 2),
         EpisodeGrads(0, {"b": 1, "a": {"x": 2, "y": None}}, terms),
         (nsi_jax.Gains.default(panda), [1, (2,)], None),
-        engine.EpisodeOutput(nsi_jax.metrics.EpisodeMetrics(*range(16)), 0),
+        engine.EpisodeOutput(nsi_jax.metrics.EpisodeMetrics(*range(17)), 0),
     ]
     for tree in trees:
         treedef = jax.tree.structure(tree)

@@ -3,7 +3,8 @@ over a minibatch of episodes by mean or CVaR, and its gradient through the close
 
 Per episode (no per-step histories; everything comes from :class:`nsi_jax.metrics.EpisodeMetrics`):
 
-``L = w_p (e_p/s_p)² + w_r (e_r/s_r)² + w_n (e_n/s_n)² + w_e (τ̇_rel/s_e)² + w_s X + w_d (1 − c)``
+``L = w_p (e_p/s_p)² + w_r (e_r/s_r)² + w_n (e_n/s_n)² + w_e (τ̇_rel/s_e)² + w_s X + w_l Y
++ w_d (1 − c)``
 
 * e_p, e_r, e_n: RMS position [m], rotation [rad] and null-space [rad] error over the episode.
   An episode that diverged counts its missing steps at the divergence threshold
@@ -13,6 +14,10 @@ Per episode (no per-step histories; everything comes from :class:`nsi_jax.metric
   [1/s] (the effort term: what a stiff, noisy or delayed loop costs the motors).
 * X: mean over steps of Σ_j max(|τ_cmd,j|/τ_max,j − 0.9, 0)², the commanded torque before
   clipping (a smooth saturation penalty with a gradient even while the torque is clipped).
+* Y: mean over steps of Σ_j max(|Δτ_req,j|/Δτ_max − 0.9, 0)², the change per step the law
+  asked for before the torque-rate limit over the limit's largest change (1 Nm per 1 ms step
+  at Franka's 1000 Nm/s): the same smooth penalty for the rate limiter, which holds the
+  command back without a word on the robot (and with a zero gradient in the limited command).
 * w_d (1 − c): a flat penalty for the steps lost to divergence.
 
 The gradient is computed per episode (``vmap`` of ``value_and_grad``; costs the same as the
@@ -84,6 +89,7 @@ class ObjectiveSpec:
     w_null: float = 0.1
     w_effort: float = 1.0
     w_saturation: float = 100.0
+    w_rate_limit: float = 1000.0
     w_divergence: float = 100.0
 
     def __post_init__(self):
@@ -138,6 +144,7 @@ class LossTerms(NamedTuple):
     null: jax.Array
     effort: jax.Array
     saturation: jax.Array
+    rate_limit: jax.Array
     divergence: jax.Array
 
 
@@ -151,9 +158,10 @@ def episode_loss(m: EpisodeMetrics, objective: ObjectiveSpec, diverge_error_m: f
     null = o.w_null * (m.rms_null_rad / o.null_scale_rad) ** 2
     effort = o.w_effort * (m.rms_tau_rate_rel_s / o.effort_scale_per_s) ** 2
     saturation = o.w_saturation * m.torque_excess
+    rate_limit = o.w_rate_limit * m.rate_limit_excess
     divergence = o.w_divergence * (1.0 - c)
-    loss = position + rotation + null + effort + saturation + divergence
-    return LossTerms(loss, position, rotation, null, effort, saturation, divergence)
+    loss = position + rotation + null + effort + saturation + rate_limit + divergence
+    return LossTerms(loss, position, rotation, null, effort, saturation, rate_limit, divergence)
 
 
 @register_tree_class  # the output of the stored gradient program
