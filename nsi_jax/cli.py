@@ -292,7 +292,7 @@ def _run_simulate(args: argparse.Namespace, phases: Phases) -> int:
 
         # before anything compiles, so every compile of this run can use (and fill) the cache
         cache = setup_compilation_cache(not args.no_cache)
-        # several processes bypass the program cache (nsi_jax.distributed)
+        # the start-up hints prefetch for one process (several load at their first call)
         hint = warm_start("simulate", args) if dist is None else None
         from nsi_jax import engine, report
         from nsi_jax.episodes import EpisodeSpec

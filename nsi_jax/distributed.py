@@ -592,12 +592,18 @@ def jax_index() -> int:
 
 def run_together(jitted: Callable, *args) -> Any:
     """``jitted(*args)`` on every process at the same moment: compiled (or loaded from the
-    persistent cache) here first, at this process's own pace, then a :func:`barrier`, then
-    run. Programs with collectives (a reduction over the episodes of every process) then start
-    together, so the first one never meets Gloo's 30 s rendezvous time-out while another
-    process is still compiling."""
+    persistent cache; a :class:`nsi_jax.program_cache.CachedProgram` from its folder) here
+    first, at this process's own pace, then a :func:`barrier`, then run. Programs with
+    collectives (a reduction over the episodes of every process) then start together, so the
+    first one never meets Gloo's 30 s rendezvous time-out while another process is still
+    compiling."""
     import jax
 
+    prepare = getattr(jitted, "prepare", None)
+    if prepare is not None:  # a CachedProgram: loaded from its folder (or traced) and compiled
+        run = prepare(*args)
+        barrier(getattr(jitted, "name", "program"))
+        return run(args)
     leaves, treedef = jax.tree.flatten(args)
     sig = (treedef, tuple((x.shape, str(x.dtype), str(x.sharding)) for x in leaves))
     per_fn = _COMPILED.setdefault(id(jitted), (jitted, {}))[1]

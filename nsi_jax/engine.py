@@ -542,10 +542,10 @@ def simulate(
     mesh, sharding, chunk = layout.mesh, layout.sharding, layout.padded
     if program_dir == "auto":
         program_dir = cache.program_dir()
-    # several processes: the serialized-program cache is bypassed (traced here; JAX's
-    # persistent XLA cache still serves), see nsi_jax.distributed
+    # several processes: each loads (or traces) and compiles the programs at its own pace,
+    # then they run together (nsi_jax.distributed.run_together)
     multi = jax.process_count() > 1
-    program_dir = None if program_dir is None or multi else Path(program_dir)
+    program_dir = None if program_dir is None else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
     # replicated: gains from a file and the tuner's replicated θ run the same program
@@ -560,7 +560,7 @@ def simulate(
             eps = distributed.shard_from_local(
                 lambda a, b, s=start: sample_chunk(key, jnp.arange(s + a, s + b)), chunk, sharding
             )
-            out = distributed.run_together(fn.fn, gains, eps)
+            out = distributed.run_together(fn, gains, eps)
             out, eps_host = distributed.gather((out, eps), mesh)
             outs.append(jax.tree.map(lambda x, c=count: x[:c], out))
             eps_all.append(jax.tree.map(lambda x, c=count: x[:c], eps_host))

@@ -352,16 +352,26 @@ class CachedProgram:
 
     # -- call ------------------------------------------------------------------------------
     def __call__(self, *args):
+        return self.prepare(*args)(args)
+
+    def prepare(self, *args) -> Callable[[tuple], Any]:
+        """The program for arguments shaped and placed like ``args``, loaded (or traced and
+        written) and compiled now, as ``run(args)``: with several processes each compiles at
+        its own pace before a barrier, and all then run together
+        (:func:`nsi_jax.distributed.run_together`). Without a folder: ``fn`` compiled here."""
         if self.directory is None:
             self.last_source = "traced"
-            return self.fn(*args)
+            if not _is_multiprocess():
+                return lambda call_args: self.fn(*call_args)
+            compiled = self.fn.lower(*args).compile()
+            return lambda call_args: compiled(*call_args)
         ingredients = self.ingredients(args)
         digest = self.digest(ingredients)
         run = self._compiled.get(digest)
         if run is None:
             run = self._load_or_export(args, ingredients, digest)
             self._compiled[digest] = run
-        return run(args)
+        return run
 
     def _load_or_export(self, args, ingredients, digest) -> Callable:
         path = self.path_for(digest)
@@ -597,6 +607,10 @@ def _placement(avals) -> dict[str, Any] | None:
             tuple(a.sharding.spec) if isinstance(a.sharding, NamedSharding) else None for a in avals
         ],
     }
+
+
+def _is_multiprocess() -> bool:
+    return jax.process_count() > 1
 
 
 def _compile(entry: Mapping[str, Any], avals=None):

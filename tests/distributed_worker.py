@@ -72,6 +72,13 @@ def main(argv: list[str]) -> int:
     grad_out = tuner.gradient(state.theta, 0)
     grad = [np.asarray(g) for g in jax.tree.leaves(grad_out.grad)]
     _log("gradient")
+    # where each program came from: "exported" (traced and written) or "loaded" (a warm run)
+    sources = [
+        engine.batch_program(robot, spec, nsi_jax.ControllerConfig(), 10, cache.program_dir()),
+        engine.sample_program(robot, spec, cache.program_dir()),
+        tuner.grad_program,
+    ]
+    _log("sources " + " ".join(f"{p.name}={p.last_source}" for p in sources))
     metrics = {f"metric_{k}": np.asarray(v) for k, v in res.metrics._asdict().items()}
     if distributed.is_writer():
         np.savez(

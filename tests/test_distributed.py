@@ -155,6 +155,30 @@ def test_same_gradient_as_one_process(runs):
     assert _rel(g1, g2) <= REL_TOL, (g1, g2)
 
 
+@pytest.mark.heavy  # two more processes, warm: they load their programs (1-2 min)
+def test_a_warm_two_process_run_loads_its_programs_and_gives_the_same_numbers(runs, tmp_path):
+    """The same two-process run again, after ``runs``: every process takes the episode,
+    sampler and gradient programs from the serialized-program cache that the first run
+    wrote (each compiles at its own pace, then a barrier), and the results are those of the
+    first run bit for bit (the same compiled program)."""
+    _, first = runs
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for i in (0, 1):
+        args = [WORKER, tmp_path / "warm.npz", CACHE_ROOT, coordinator, 2, i]
+        procs.append(_start(args, tmp_path / f"warm{i}.log"))
+    assert _wait(procs) == [0, 0], _tails(procs)
+    for _, log in procs:
+        sources = [x for x in log.read_text().splitlines() if " sources " in x]
+        assert len(sources) == 1, log.read_text()[-2000:]
+        got = dict(kv.split("=") for kv in sources[0].split(" sources ")[1].split())
+        assert got == {"episodes-panda": "loaded", "sample-panda": "loaded", "grad-panda": "loaded"}
+    with np.load(tmp_path / "warm.npz") as warm:
+        assert sorted(warm) == sorted(first)
+        for k in first:
+            np.testing.assert_array_equal(warm[k], first[k], err_msg=k)
+
+
 @pytest.mark.heavy  # three processes tracing the gradient program: 5-7 min
 def test_cli_simulate_on_two_processes_process_0_writes(runs, tmp_path):
     """The same command on both processes; process 1 is given another --out to show it writes

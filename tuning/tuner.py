@@ -222,10 +222,8 @@ class Tuner:
         self.opt = optimizer(settings)
         self.program_dir = cache.program_dir() if program_dir == "auto" else program_dir
         # several processes (jax.distributed): every device of every process; episodes are
-        # global arrays, θ is replicated, the serialized-program cache is bypassed
+        # global arrays, θ is replicated; each process loads the serialized programs itself
         self.multiprocess = jax.process_count() > 1
-        if self.multiprocess:
-            self.program_dir = None
         ndev = len(jax.devices())
         if self.multiprocess and settings.batch % ndev:
             raise ConfigError(
@@ -275,7 +273,7 @@ class Tuner:
         if self.multiprocess:
             # per-episode gradients stay on each process's devices (no collective); the
             # weighted sum spans the processes, so it starts together
-            per_episode = self.grad_program.fn(theta, episodes)
+            per_episode = self.grad_program(theta, episodes)
             return distributed.run_together(self._combine, per_episode, place(valid))
         return self._combine(self.grad_program(theta, episodes), valid)
 
