@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib
 import math
 import os
@@ -477,10 +478,12 @@ def _add_distributed_args(parser) -> None:
     add_cli_args(parser)
 
 
+@functools.lru_cache(maxsize=4)
 def build_parser(extend=None) -> argparse.ArgumentParser:
     """The parser of the nsi_jax commands; ``extend(subparsers)`` adds more (the installed
     ``nsi-jax`` command is :func:`tuning.cli.main`, which adds ``tune``: nsi_jax never
-    imports tuning)."""
+    imports tuning). Built once per ``extend`` (30 ms: in-process callers such as notebooks
+    and tests run many commands); parsing leaves it unchanged."""
     p = _Parser(prog="nsi-jax", description="Null-space Cartesian impedance control in JAX + MJX.")
     sub = p.add_subparsers(dest="command", required=True)
     if extend is not None:

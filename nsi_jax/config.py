@@ -17,6 +17,16 @@ import yaml
 
 from .errors import ConfigError
 
+# libyaml's parser where PyYAML has it (its wheels do): the same documents and the same
+# errors as the pure-Python SafeLoader, about ten times faster on a gains file
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def safe_load(text: str) -> Any:
+    """``yaml.safe_load(text)``, through libyaml when PyYAML has it."""
+    return yaml.load(text, Loader=_SAFE_LOADER)
+
+
 T = TypeVar("T")
 
 
@@ -106,7 +116,7 @@ def load_yaml(cls: type[T], path: str | Path) -> T:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read: {e}") from e
     try:
-        data = yaml.safe_load(text) or {}
+        data = safe_load(text) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML: {e}") from e
     if not isinstance(data, Mapping):

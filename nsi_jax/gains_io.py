@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
+from .config import safe_load
 from .errors import ConfigError
 from .gains import DAMPING_MODES, Gains
 from .robot import Robot
@@ -370,7 +371,7 @@ def read_yaml(path: str | Path, what: str = "gains file") -> Any:
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read {what}: {e}") from e
     try:
-        return yaml.safe_load(text)
+        return safe_load(text)
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from e
 

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from ._mjx import mjx
+from .config import safe_load
 from .errors import RobotFileNotFoundError, RobotModelError
 from .robot_plant import LoadReport, Plant, build_plant, manipulability
 
@@ -231,7 +232,7 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:
 
 def _load_metadata(path: Path) -> dict[str, Any]:
     try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
+        meta = safe_load(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError as e:
         raise RobotModelError(f"'{path}' is not UTF-8 text ({e.reason}); save it as UTF-8") from e
     except yaml.YAMLError as e:

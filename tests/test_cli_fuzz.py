@@ -229,7 +229,10 @@ FILE_CASES: tuple[tuple[str, Callable[[Path], None]], ...] = (
 
 
 def _dump(path: Path, doc) -> Path:
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    # libyaml where PyYAML has it: ~1000 files per test, ten times faster than pure Python
+    path.write_text(
+        yaml.dump(doc, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
+    )
     return path
 
 

@@ -135,6 +135,7 @@ def _family_options_arg(args) -> dict:
     """The mapping of ``--family-options`` (YAML text), {} when absent; needs --family."""
     import yaml
 
+    from nsi_jax.config import safe_load
     from nsi_jax.errors import ConfigError
 
     text = getattr(args, "family_options", None)
@@ -143,7 +144,7 @@ def _family_options_arg(args) -> dict:
     if getattr(args, "family", None) is None:
         raise ConfigError("--family-options: needs --for (the options are a controller's)")
     try:
-        data = yaml.safe_load(text)
+        data = safe_load(text)
     except yaml.YAMLError as e:
         raise ConfigError(f"--family-options: not YAML ({str(e).splitlines()[0]})") from e
     if data is None:
