@@ -9,9 +9,11 @@ with x̃ = (p − p_d, e_R(R, R_d)), ``μ ẋ_d = Λ (J M⁻¹ C(q, q̇) − J̇
 ``J̄ = M⁻¹ Jᵀ Λ``. Written for one arm; batch with ``jax.vmap``.
 
 Controller state is explicit (:class:`ControllerState`): the last commanded torque, needed by
-the torque-rate limit. Order of the output stages: error clipping → law (→ null-space torque
-clip → + C(q, q̇) q̇ if configured) → rate limit on the commanded torque τ − g (as franka_ros
-does) → output low-pass filter (crisp) → + g → saturation of the total τ to the actuator limits.
+the torque-rate limit. Order of the output stages, as on the robot: error clipping → law
+(→ null-space torque clip → + C(q, q̇) q̇ if configured) → the controller's own clamp of the
+change of τ − g per step (``max_delta_tau_Nm``: franka_ros, crisp, Mayr) → its output low-pass
+filter (crisp) → the robot's torque-rate limiter (``torque_rate_limit_Nm_per_s``: libfranka's)
+→ + g → saturation of the total τ to the actuator limits.
 The robot-side controllers' laws are configurations of this one law: :mod:`nsi_jax.families`.
 """
 
@@ -83,17 +85,17 @@ class ControllerConfig:
         ``use_coriolis_compensation``). The episode engine hands the law the plant's C q̇ (its
         ``Terms.c = qfrc_bias − g_nominal`` would also hold an unknown payload's gravity).
       max_delta_tau_Nm: limit on the change of τ − g per control step [Nm] (franka_ros 1.0,
-        crisp ``max_delta_tau`` 0.5, Mayr ``delta_tau_max`` 1.0); None = off. With
-        ``torque_rate_limit_Nm_per_s`` also set, the tighter of the two applies. Needs a
+        crisp ``max_delta_tau`` 0.5, Mayr ``delta_tau_max`` 1.0): the controller's own clamp,
+        before its filter and the robot's ``torque_rate_limit_Nm_per_s``; None = off. Needs a
         ControllerState.
       error_clip: how ``max_position_error_m`` / ``max_rotation_error_rad`` clip: "norm"
         (scale the 3-vector down to the limit) or "per_axis" (clamp each component to
         ±limit, crisp's ``error_clip``).
       null_torque_limit_Nm: clamp each component of the projected null-space torque P τ₀ to
         ±this [Nm] (crisp ``nullspace.max_tau``, 5 Nm); None = off.
-      torque_filter: output low-pass ``τ_cmd ← (1 − β) τ_prev + β τ_cmd`` after the rate limit,
-        β = this in (0, 1] (crisp ``filter.output_torque``, 0.5); None = off. Needs a
-        ControllerState.
+      torque_filter: output low-pass ``τ_cmd ← (1 − β) τ_prev + β τ_cmd`` after the
+        controller's clamp and before the robot's rate limiter, β = this in (0, 1] (crisp
+        ``filter.output_torque``, 0.5); None = off. Needs a ControllerState.
     """
 
     projector: str = "dynamic"
@@ -177,9 +179,9 @@ class ControllerState(NamedTuple):
       tau_cmd: (n,) last commanded torque τ − g [Nm | N] (torque-rate limit).
       D_task: (6, 6) [N s/m | Nm s/rad], D_null: (n, n) [Nm s/rad] damping matrices held
         between updates (``ControllerConfig.damping_update_steps``).
-      dtau_requested: (n,) the change of τ − g the law asked for in its last step, before
-        the rate limit and the filter [Nm | N]: how hard it pushed against the rate limit
-        (a tuning loss weighs it; the limited command has no gradient there).
+      dtau_requested: (n,) the change of τ − g the controller sent the robot's rate limiter
+        in its last step (after its own clamp and filter) [Nm | N]: how hard it pushed
+        against that limit (a tuning loss weighs it; the limited command has no gradient).
     """
 
     tau_cmd: jax.Array
@@ -324,13 +326,15 @@ def joint_velocity_for_feedforward(t: Terms, target: Target, config: ControllerC
     return la.spd_solve(t.M, t.J.T) @ la.spd_solve(A, target.xdot_world_ee)
 
 
-def max_torque_step(config: ControllerConfig, dt: float) -> float | None:
-    """Largest change of τ − g per control step [Nm]: the tighter of the rate limit times dt
-    and ``max_delta_tau_Nm``; None when neither is set."""
-    steps = [s for s in (config.max_delta_tau_Nm,) if s is not None]
-    if config.torque_rate_limit_Nm_per_s is not None:
-        steps.append(config.torque_rate_limit_Nm_per_s * dt)
-    return min(steps) if steps else None
+def rate_limit_step(config: ControllerConfig, dt: float) -> float | None:
+    """Largest change of τ − g per control step that the robot's rate limiter lets through
+    [Nm]: ``torque_rate_limit_Nm_per_s`` times dt; None when there is no limiter."""
+    rate = config.torque_rate_limit_Nm_per_s
+    return None if rate is None else rate * dt
+
+
+def _limit_change(prev: jax.Array, cmd: jax.Array, step: float) -> jax.Array:
+    return prev + jnp.clip(cmd - prev, -step, step)
 
 
 def law(
@@ -364,13 +368,15 @@ def law(
         tau_cmd = tau_cmd + t.c
     if config.needs_state and state is None:
         raise ConfigError(_NEEDS_STATE)
-    max_step = max_torque_step(config, dt)
     prev = state.tau_cmd if state is not None else jnp.zeros_like(tau_cmd)
-    dtau_requested = tau_cmd - prev
-    if max_step is not None:
-        tau_cmd = state.tau_cmd + jnp.clip(tau_cmd - state.tau_cmd, -max_step, max_step)
+    if config.max_delta_tau_Nm is not None:  # the controller's own clamp
+        tau_cmd = _limit_change(prev, tau_cmd, config.max_delta_tau_Nm)
     if config.torque_filter is not None:
-        tau_cmd = state.tau_cmd + config.torque_filter * (tau_cmd - state.tau_cmd)
+        tau_cmd = prev + config.torque_filter * (tau_cmd - prev)
+    dtau_requested = tau_cmd - prev  # what reaches the robot's rate limiter
+    rate_step = rate_limit_step(config, dt)
+    if rate_step is not None:
+        tau_cmd = _limit_change(prev, tau_cmd, rate_step)
     tau = t.g + tau_cmd if config.gravity_compensation else tau_cmd
     if config.saturate:
         lim = jnp.asarray(torque_limits, tau.dtype)

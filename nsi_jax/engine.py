@@ -33,7 +33,7 @@ from .controller import (
     ControllerState,
     joint_velocity_for_feedforward,
     law,
-    max_torque_step,
+    rate_limit_step,
 )
 from .dynamics import coriolis_times, gravity_torque, terms
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
@@ -282,7 +282,7 @@ def episode_fn(
         friction_on = spec.randomization.friction_on
         payload_on = spec.randomization.payload_on
 
-        max_step = max_torque_step(cfg, dt)
+        max_step = rate_limit_step(cfg, dt)  # the robot's limiter, weighed in the metrics
 
         def control_step(carry, step):
             state, cs, buf, tau_prev, acc, bad, bad_step = carry
@@ -354,7 +354,7 @@ def episode_fn(
                 tau_commanded=tm.g + cs_new.tau_cmd if cfg.gravity_compensation else cs_new.tau_cmd,
                 torque_limits=limits,
                 dtau_requested=cs_new.dtau_requested,
-                max_torque_step=max_step,
+                rate_limit_step_Nm=max_step,
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)

@@ -82,7 +82,7 @@ def update(
     tau_commanded: jax.Array | None = None,
     torque_limits: jax.Array | None = None,
     dtau_requested: jax.Array | None = None,
-    max_torque_step: float | None = None,
+    rate_limit_step_Nm: float | None = None,
 ) -> Accumulator:
     """Add one control step (ignored where ``valid`` is False). Errors are vectors; the
     settling windows of the pushes are ``[window_start_j, window_end_j)`` in steps. A push has
@@ -93,10 +93,11 @@ def update(
     ``torque_limits`` (n,): for the smooth effort and saturation terms of a tuning loss
     (torque rate relative to the limit, and the squared excess over 90 % of the limit).
 
-    ``dtau_requested`` (n,): the change of the command the law asked for this step before the
-    rate limit, and ``max_torque_step``: the limit's largest change per step [Nm], for the
-    same smooth excess over 90 % of the rate limit (nonzero while the limiter holds the
-    command back, where the limited command itself has no gradient)."""
+    ``dtau_requested`` (n,): the change of the command that reached the robot's rate limiter
+    this step (after the controller's own clamp and filter), and ``rate_limit_step_Nm``: the
+    limiter's largest change per step [Nm], for a smooth excess over RATE_LIMIT_KNEE of it
+    (nonzero as the limiter nears or holds the command back, where the limited command
+    itself has no gradient)."""
     v = valid.astype(e_pos.dtype)
     if torque_limits is None:
         sq_rate = excess = jnp.zeros((), e_pos.dtype)
@@ -105,10 +106,10 @@ def update(
         sq_rate = la.dot(rate_rel, rate_rel)
         over = jnp.abs(tau if tau_commanded is None else tau_commanded) / torque_limits - 0.9
         excess = la.vsum(jnp.maximum(over, 0.0) ** 2)
-    if dtau_requested is None or max_torque_step is None:
+    if dtau_requested is None or rate_limit_step_Nm is None:
         rate_excess = jnp.zeros((), e_pos.dtype)
     else:
-        rate_over = jnp.abs(dtau_requested) / max_torque_step - RATE_LIMIT_KNEE
+        rate_over = jnp.abs(dtau_requested) / rate_limit_step_Nm - RATE_LIMIT_KNEE
         rate_excess = la.vsum(jnp.maximum(rate_over, 0.0) ** 2)
     ep, er, en = (jnp.sqrt(la.dot(x, x) + 1e-30) for x in (e_pos, e_rot, e_null))
     in_window = (step >= window_start) & (step < window_end)

@@ -27,7 +27,7 @@ from conftest import get_robot, random_states
 import nsi_jax
 from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target
 from nsi_jax import families as fam
-from nsi_jax.controller import law, max_torque_step
+from nsi_jax.controller import law, rate_limit_step
 
 JIT_OPTS = {"xla_backend_optimization_level": 0}
 N_STATES = 20
@@ -431,16 +431,16 @@ def test_family_stages_act(robot_id):
 
 def test_default_config_unchanged():
     """The new options default to off, so ControllerConfig() runs today's law (the existing
-    tests of test_controller check it against its numpy law); the rate-limit step is exactly
-    rate·dt as before when max_delta_tau_Nm is unset."""
+    tests of test_controller check it against its numpy law); the robot's rate-limit step is
+    exactly rate·dt."""
     c = ControllerConfig()
     assert c.pinv_damping is None and c.coriolis_compensation is False
     assert c.max_delta_tau_Nm is None and c.error_clip == "norm"
     assert c.null_torque_limit_Nm is None and c.torque_filter is None and not c.needs_state
-    assert max_torque_step(ControllerConfig(torque_rate_limit_Nm_per_s=1000.0), 1e-3) == 1.0
-    assert max_torque_step(c, 1e-3) is None
-    both = ControllerConfig(torque_rate_limit_Nm_per_s=1000.0, max_delta_tau_Nm=0.5)
-    assert max_torque_step(both, 1e-3) == 0.5  # the tighter one
+    assert rate_limit_step(ControllerConfig(torque_rate_limit_Nm_per_s=1000.0), 1e-3) == 1.0
+    assert rate_limit_step(c, 1e-3) is None
+    # the controller's own clamp is not the robot's limiter
+    assert rate_limit_step(ControllerConfig(max_delta_tau_Nm=0.5), 1e-3) is None
 
 
 def test_family_config_fields():

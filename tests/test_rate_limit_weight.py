@@ -14,7 +14,7 @@ from conftest import get_robot, random_states
 
 import nsi_jax
 from nsi_jax import ControllerConfig, ControllerState, Target, metrics
-from nsi_jax.controller import law, max_torque_step
+from nsi_jax.controller import law, rate_limit_step
 from tuning import objective as obj
 
 LIMITED = ControllerConfig(torque_rate_limit_Nm_per_s=1000.0, saturate=False)
@@ -61,7 +61,7 @@ def _excess(robot, state, config):
         jnp.zeros(0, jnp.int32),
         jnp.zeros(0, jnp.int32),
         dtau_requested=state.dtau_requested,
-        max_torque_step=max_torque_step(config, 1e-3),
+        rate_limit_step_Nm=rate_limit_step(config, 1e-3),
     )
     return acc.sum_rate_excess
 
@@ -119,3 +119,26 @@ def test_the_loss_weighs_the_excess_by_w_rate_limit():
         terms = obj.episode_loss(m, obj.ObjectiveSpec(w_rate_limit=w), 0.2)
         assert float(terms.rate_limit) == pytest.approx(w * 0.02, rel=1e-6)
         assert float(terms.loss) == pytest.approx(w * 0.02, rel=1e-6)
+
+
+def test_output_stages_run_in_the_robots_order(setup):
+    """The controller's clamp, then its filter, then the robot's limiter: a crisp-like
+    output (0.5 Nm clamp, filter 0.5) sends at most 0.25 Nm a step, which the 1 Nm limiter
+    lets through, so nothing is weighed; with the filter alone the limiter clips the
+    filtered change (not the filter the clipped one)."""
+    robot, t, target = setup
+    prev = jnp.zeros(robot.n, robot.dtype)
+    crisp_like = ControllerConfig(
+        torque_rate_limit_Nm_per_s=1000.0, max_delta_tau_Nm=0.5, torque_filter=0.5, saturate=False
+    )
+    _, s = _step(robot, t, target, crisp_like, 1.0, prev)
+    assert float(jnp.max(jnp.abs(s.dtau_requested))) == pytest.approx(0.25, rel=1e-6)
+    np.testing.assert_allclose(s.tau_cmd, s.dtau_requested, rtol=0, atol=1e-7)
+    assert float(_excess(robot, s, crisp_like)) == 0.0
+    _, free = _step(robot, t, target, FREE, 1.0, prev)
+    filtered = ControllerConfig(
+        torque_rate_limit_Nm_per_s=1000.0, torque_filter=0.1, saturate=False
+    )
+    _, f = _step(robot, t, target, filtered, 1.0, prev)
+    want = np.clip(0.1 * np.asarray(free.tau_cmd), -1.0, 1.0)
+    np.testing.assert_allclose(f.tau_cmd, want, rtol=1e-5, atol=1e-6)
