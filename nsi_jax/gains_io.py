@@ -126,7 +126,7 @@ def _umask() -> int:
     return mask
 
 
-def _write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
+def write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder.
 
     Without ``overwrite`` the final step is ``os.link`` (fails if ``path`` appeared meanwhile),
@@ -185,7 +185,7 @@ def save_gains(
     )
     text = header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
     try:
-        _write_text_atomic(p, text, overwrite)
+        write_text_atomic(p, text, overwrite)
     except FileExistsError:
         raise ConfigError(
             f"{p}: file exists; choose another path or pass overwrite=True to replace it"

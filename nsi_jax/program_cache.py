@@ -51,7 +51,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 MAGIC = b"NSIPROG2\n"  # 2: JSON header + serialized jax.export bytes (1 was a pickle)
 SUFFIX = ".nsiprog"
-_UNTRACED_SOURCES = ("cli.py", "report.py")
 MAX_ENTRIES = 64  # oldest entries beyond this are deleted when a new one is written
 
 
@@ -80,15 +79,10 @@ def package_digest(pkg: Path, skip_names: tuple[str, ...] = (), skip_dirs=()) ->
 
 def _source_digest_now() -> str:
     """sha256 of nsi_jax's Python source files (names and contents), except those that no
-    traced program runs (the command line, reports, benchmarks)."""
-    h = hashlib.sha256()
+    traced program runs: the command line (``cli/``), the benchmarks (``benchmarks/``) and the
+    reports (``report.py``)."""
     pkg = Path(__file__).resolve().parent
-    for p in sorted(pkg.rglob("*.py")):
-        if p.name in _UNTRACED_SOURCES or "benchmarks" in p.relative_to(pkg).parts:
-            continue
-        h.update(str(p.relative_to(pkg)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
+    return package_digest(pkg, skip_names=("report.py",), skip_dirs=("cli", "benchmarks"))
 
 
 _SOURCE_DIGEST = _source_digest_now()

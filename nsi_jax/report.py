@@ -114,20 +114,20 @@ def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -
     return p
 
 
-def _write_text(path: Path, text: str) -> Path:
+def write_text(path: Path, text: str) -> Path:
     return atomic_write(path, lambda f: f.write(text.encode("utf-8")))
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
     """Plain JSON data: numpy scalars/arrays to Python, non-finite floats to null."""
     if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, np.generic):
-        return _jsonable(x.item())
+        return jsonable(x.item())
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, Path):
@@ -362,10 +362,10 @@ def write_outputs(
     full_meta.setdefault("units", {k: u for k, _, u in SUMMARY_ROWS})
     doc = {"aggregate": agg, "meta": full_meta}
     paths = {
-        "metrics.json": _write_text(
-            out / "metrics.json", json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n"
+        "metrics.json": write_text(
+            out / "metrics.json", json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n"
         ),
-        "episodes.csv": _write_text(out / "episodes.csv", episodes_csv(result, robot)),
+        "episodes.csv": write_text(out / "episodes.csv", episodes_csv(result, robot)),
         "envelope.png": _save_png(envelope_figure(result), out / "envelope.png"),
         "by_body.png": _save_png(by_body_figure(result, robot), out / "by_body.png"),
     }

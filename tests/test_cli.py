@@ -22,8 +22,9 @@ import yaml
 from conftest import ROOT
 
 import nsi_jax
-from nsi_jax import _timings, cli
+from nsi_jax import _timings, cache, cli
 from nsi_jax.benchmarks import numpy_law
+from nsi_jax.cli import bench, caches, options
 from nsi_jax.episodes import default_push_bodies
 from nsi_jax.gains_io import gains_to_dict, load_gains, save_gains
 
@@ -37,7 +38,7 @@ OUTPUTS = ("metrics.json", "episodes.csv", "envelope.png", "by_body.png")
 def _test_cache(monkeypatch):
     """The CLI's compilation cache = the test suite's (never the user's ~/.cache)."""
     monkeypatch.setenv(
-        cli.CACHE_ENV, os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
+        cache.CACHE_ENV, os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
     )
 
 
@@ -87,7 +88,7 @@ def test_simulate_outputs_and_no_clobber(tmp_path, capsys):
     assert len(rows) == EPISODES
     assert [int(r["episode"]) for r in rows] == list(range(EPISODES))
     for r in rows:
-        assert r["push_bodies"] in default_push_bodies(cli._load_robot("panda"))
+        assert r["push_bodies"] in default_push_bodies(options.load_robot("panda"))
         assert 10.0 <= float(r["push_force_N"]) <= 40.0  # default force range [N]
         for k in ("rms_pos_m", "peak_pos_m", "peak_tau_worst_Nm", "payload_kg"):
             assert math.isfinite(float(r[k])), k
@@ -202,15 +203,15 @@ def test_missing_out_is_an_argparse_error(capsys):
 
 
 def test_cache_dir_env_and_xdg(monkeypatch, tmp_path):
-    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path / "c"))
-    assert cli.default_cache_dir() == tmp_path / "c"
-    monkeypatch.delenv(cli.CACHE_ENV)
+    monkeypatch.setenv(cache.CACHE_ENV, str(tmp_path / "c"))
+    assert caches.default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv(cache.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
-    assert cli.default_cache_dir() == tmp_path / "x" / "nsi_jax"
+    assert caches.default_cache_dir() == tmp_path / "x" / "nsi_jax"
 
 
 def test_sim_benchmark_registered():
-    assert cli.BENCHMARKS["sim"] == "nsi_jax.benchmarks.sim"
+    assert bench.BENCHMARKS["sim"] == "nsi_jax.benchmarks.sim"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -513,7 +513,7 @@ def _numeric_options(command: str) -> list[tuple[str, type]]:
 
     from nsi_jax import cli as base
 
-    parser = base.build_parser(extend=cli._extend)
+    parser = base.build_parser((cli.EXTENSION,))
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     out = []
     for action in sub.choices[command]._actions:

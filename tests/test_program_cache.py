@@ -574,10 +574,11 @@ def test_exit_waits_for_a_prefetch_in_flight(tmp_path):
 
 def test_the_warm_start_hint_ignores_options_that_change_no_program():
     from nsi_jax import cli
+    from nsi_jax.cli import caches
 
     def hint(*extra):
         argv = ["simulate", "--robot", "panda", "--episodes", "8", *extra]
-        return cli.program_hint("simulate", cli.build_parser().parse_args(argv))
+        return caches.program_hint("simulate", cli.build_parser().parse_args(argv))
 
     base = hint("--out", "a", "--seed", "1")
     assert base == hint("--out", "b", "--seed", "2", "--no-progress", "--overwrite")

@@ -102,7 +102,7 @@ def nsi_jax_parser():
     from nsi_jax import cli
     from tuning import cli as tuning_cli
 
-    return cli.build_parser(tuning_cli._extend)
+    return cli.build_parser((tuning_cli.EXTENSION,))
 
 
 def run_nsi_jax(argv: list[str]) -> tuple[int, str]:

@@ -25,8 +25,9 @@ import yaml
 from conftest import FIXTURES
 
 import nsi_jax
-from nsi_jax import RobotFileNotFoundError, RobotModelError, cli, robot_cli
-from nsi_jax.robot_report import format_report
+from nsi_jax import RobotFileNotFoundError, RobotModelError, cache, cli
+from nsi_jax.cli import options as robot_cli
+from nsi_jax.cli.robot import format_report
 
 PANDA_DIR = FIXTURES / "panda_public"
 ARM = PANDA_DIR / "panda_arm.xml"
@@ -482,7 +483,7 @@ def _test_cache(monkeypatch):
     from conftest import ROOT
 
     monkeypatch.setenv(
-        cli.CACHE_ENV, os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
+        cache.CACHE_ENV, os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache"))
     )
 
 
@@ -503,9 +504,9 @@ def test_simulate_and_tune_load_with_the_robot_options(tmp_path, capsys):
 
 
 def test_every_robot_command_takes_ee_and_joints():
-    from tuning.cli import _extend
+    from tuning.cli import EXTENSION
 
-    p = cli.build_parser(_extend)
+    p = cli.build_parser((EXTENSION,))
     for cmd in (["simulate", "--out", "x"], ["tune", "--out", "x"]):
         args = p.parse_args(
             [*cmd, "--robot", str(HAND), "--ee", "hand", "--joints", "joint1,joint2"]

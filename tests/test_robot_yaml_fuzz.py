@@ -11,7 +11,7 @@ import pytest
 import yaml
 from conftest import ROOT
 
-from nsi_jax import robot_cli
+from nsi_jax.cli import options as robot_cli
 from tuning.cli import main
 
 

@@ -14,8 +14,9 @@ import time
 import pytest
 from conftest import CACHE_ROOT, FIXTURES
 
-from nsi_jax import _timings, cli
+from nsi_jax import _timings, cache, cli
 from nsi_jax.benchmarks import startup
+from nsi_jax.cli import bench
 
 HEAVY = ("jax", "jaxlib", "mujoco", "matplotlib", "tqdm")
 FLAG = "--xla_cpu_use_fusion_emitters=false"
@@ -167,8 +168,9 @@ def test_errors_and_xla_modules_need_no_jax():
 
 def test_info_and_report_import_no_matplotlib():
     code = (
-        "import sys, json\nfrom nsi_jax.cli import main, _Progress\nimport nsi_jax.report\n"
-        "code = main(['info'])\np = _Progress(3, enabled=False)\np(3, 3)\np.close()\n"
+        "import sys, json\nfrom nsi_jax.cli import main\nfrom nsi_jax.cli.output import Progress\n"
+        "import nsi_jax.report\n"
+        "code = main(['info'])\np = Progress(3, enabled=False)\np(3, 3)\np.close()\n"
         "print('RESULT ' + json.dumps({'code': code, 'first': p.first_chunk_s is not None, "
         "'mpl': 'matplotlib' in sys.modules, 'tqdm': 'tqdm' in sys.modules}))"
     )
@@ -382,11 +384,11 @@ def test_bench_startup_arguments(tmp_path, capsys):
 def test_bench_startup_children_use_a_fresh_cache_and_valid_cli_options(tmp_path, monkeypatch):
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/somewhere/else")
     env = startup.child_env(tmp_path)
-    assert env[cli.CACHE_ENV].startswith(str(tmp_path))
+    assert env[cache.CACHE_ENV].startswith(str(tmp_path))
     assert env["XDG_CACHE_HOME"].startswith(str(tmp_path))
     assert "JAX_COMPILATION_CACHE_DIR" not in env
     cmd = startup.simulate_cmd(8, 0.05, tmp_path / "o")
     assert cmd[:4] == [sys.executable, "-m", "nsi_jax.cli", "simulate"]
     args = cli.build_parser().parse_args(cmd[3:])  # the benchmark speaks the CLI's options
     assert (args.episodes, args.duration, args.no_progress, args.timings) == (8, 0.05, True, True)
-    assert cli.BENCHMARKS["startup"] == "nsi_jax.benchmarks.startup"
+    assert bench.BENCHMARKS["startup"] == "nsi_jax.benchmarks.startup"

@@ -790,7 +790,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     root = cache.enable() if not args.no_cache else None
     import jax
 
-    from nsi_jax.report import _jsonable, _write_text, versions
+    from nsi_jax.report import jsonable, versions, write_text
 
     from . import objective as obj
     from .params import Parameterization
@@ -911,7 +911,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "cma": None if cma is None else cma.__version__,
         "total_s": time.perf_counter() - t_process,
     }
-    _write_text(out / JSON_NAME, json.dumps(_jsonable(doc), indent=2) + "\n")
+    write_text(out / JSON_NAME, json.dumps(jsonable(doc), indent=2) + "\n")
     from .report import save_png
 
     save_png(figure(traces, args.kinds), out / PNG_NAME)

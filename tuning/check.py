@@ -435,12 +435,12 @@ def record_margins(src: CheckSource, robot: Robot, m: Mapping[str, Any]) -> None
     """Rewrite the canonical file of ``src`` with ``meta.margins = m`` (atomic: the file is
     either the old one or the new one; gains and the rest of ``meta`` unchanged)."""
     from nsi_jax.gains_io import save_gains
-    from nsi_jax.report import _jsonable
+    from nsi_jax.report import jsonable
 
     if src.fmt != "canonical":
         raise ConfigError("--record: only a canonical gains file can hold the margins")
     meta = dict(src.provenance)
-    meta["margins"] = json.loads(json.dumps(_jsonable(dict(m))))
+    meta["margins"] = json.loads(json.dumps(jsonable(dict(m))))
     save_gains(src.path, src.gains, robot, overwrite=True, meta=meta)
 
 

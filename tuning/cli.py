@@ -1,13 +1,14 @@
-"""The installed ``nsi-jax`` command: nsi_jax's commands plus ``tune``.
+"""The installed ``nsi-jax`` command: nsi_jax's commands plus ``tune`` and ``check``.
 
-It lives here because ``tune`` needs both packages and nsi_jax must never import tuning:
-:func:`main` builds :func:`nsi_jax.cli.build_parser` and adds the ``tune`` sub-command, so
-``python -m nsi_jax.cli`` keeps working without this package.
+It lives here because ``tune`` and ``check`` need both packages and nsi_jax must never import
+tuning: :data:`EXTENSION` is what tuning adds to :func:`nsi_jax.cli.main` (its commands, the
+``bench tune|grad|sweep`` benchmarks, the export assessor that re-simulates a lossy conversion),
+so ``python -m nsi_jax.cli`` keeps working without this package.
 
 ``nsi-jax tune --robot panda --out runs/panda`` tunes the default gains on the default scenario
-(:data:`tuning.objective.DEFAULT_SPEC`) and writes ``gains.yaml`` (canonical format, provenance
-in ``meta``), ``metrics.json`` (``heldout.before`` / ``heldout.after`` on the same episodes,
-history, timings), ``loss.png``, ``before_after.png`` and ``checkpoint.npz``.
+(:data:`tuning.objective.DEFAULT_SPEC`) and writes ``gains.yaml``, ``metrics.json``,
+``loss.png``, ``before_after.png`` and ``checkpoint.npz`` (:func:`tuning.run.tune_into` does the
+same from Python).
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from pathlib import Path
 
 from nsi_jax import cli as base
 from nsi_jax import distributed
+from nsi_jax.cli import caches, options
 
-OUTPUTS = ("gains.yaml", "metrics.json", "loss.png", "before_after.png")
 # nsi_jax.families.FAMILIES, spelled out so that argument checks run before jax is imported
 FAMILIES = ("franka_ros2", "crisp", "cartesian_impedance_controller")
 
@@ -37,7 +38,7 @@ def add_tune(sub) -> None:
     )
     s.add_argument("--robot", default="panda", help="built-in name or model path (panda)")
     s.add_argument("--out", required=True, help="output folder (new or empty; or --resume)")
-    base._add_distributed_args(s)
+    options.add_distributed_args(s)
     s.add_argument("--spec", default=None, help="EpisodeSpec YAML (default: the tuning scenario)")
     s.add_argument("--objective", default=None, help="objective weights YAML (defaults)")
     s.add_argument("--gains", default=None, help="start from these canonical gains (defaults)")
@@ -128,7 +129,7 @@ def _check_args(args) -> None:
                 f"--resume: no checkpoint at '{out / 'checkpoint.npz'}'; run without --resume"
             )
     elif dist is None or dist.process_id == 0:
-        base._check_out_dir(out, args.overwrite, create=False)
+        options.check_out_dir(out, args.overwrite, create=False)
 
 
 def _family_options_arg(args) -> dict:
@@ -172,199 +173,38 @@ def _tune(args: argparse.Namespace) -> int:
     _check_args(args)
     t_process = time.perf_counter()
 
-    import jax
-
-    import nsi_jax
-    from nsi_jax.errors import ConfigError
-    from nsi_jax.gains_io import save_gains
-    from nsi_jax.report import _jsonable, _write_text, versions
-
-    from . import objective as obj
-    from . import report
-    from .params import Parameterization, at_bounds
-    from .tuner import CHECKPOINT, TuneInterrupted, Tuner, TuneSettings
+    from . import run
+    from .tuner import CHECKPOINT, TuneInterrupted
 
     out = Path(args.out).expanduser()
-    dist, writer = distributed.spec_from_args(args), True
-    if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
-        distributed.setup(dist, after_failure=lambda: _after_peer_failure(args, out))
-        writer = distributed.is_writer()
-        if args.resume:
-            distributed.check_same_file(
-                "--resume",
-                out / CHECKPOINT,
-                "--out must be a folder every process sees (a shared file system), or copy "
-                "the checkpoint there",
-            )
-    cache_root = base.setup_compilation_cache(not args.no_cache)
-    hint = base.warm_start("tune", args) if dist is None else None
-    robot = base._load_robot(args.robot)
-    spec = base.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
-    objective = obj.ObjectiveSpec()
-    if args.objective is not None:
-        try:
-            objective = obj.ObjectiveSpec.from_yaml(args.objective)
-        except ConfigError as e:
-            raise ConfigError(f"--objective: {e}") from e
-    frozen = tuple(g.strip() for g in args.freeze.split(",") if g.strip())
-    family = getattr(args, "family", None)
-    try:
-        param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen, family=family)
-    except ConfigError as e:
-        raise ConfigError(f"--param/--freeze: {e}") from e
-    config, family_options = None, None
-    if family is not None:
-        from nsi_jax import families
-
-        try:
-            family_options = families.resolve_options(family, _family_options_arg(args))
-        except ConfigError as e:
-            raise ConfigError(f"--family-options: {e}") from e
-        config = families.family_config(family, family_options)
-    if family is not None and args.gains is None:
-        start = families.family_default_gains(family, robot)[0]
-    elif family is not None:
-        start = _family_start(args.gains, robot, family)
-    else:
-        start = base.load_gains_arg(args, robot)
-    if family is not None:
-        for issue in families.family_gains_check(family, start):
-            print(f"nsi-jax: warning: --gains: {issue}; projected onto {family}", file=sys.stderr)
-    try:
-        theta0 = param.init_theta(start)
-    except ConfigError as e:
-        raise ConfigError(f"--gains: {e}") from e
-    settings = TuneSettings(
-        steps=args.steps,
-        batch=args.batch,
-        heldout=args.heldout,
-        eval_every=args.eval_every,
-        learning_rate=args.lr,
-        seed=args.seed,
-        mode=args.mode,
-    )
-    problem = obj.make_problem(robot, param, spec, objective, config=config, risk=args.risk)
-    tuner = Tuner(problem, settings)
+    dist, writer = _join_processes(args, out)
+    cache_root = caches.setup_compilation_cache(not args.no_cache)
+    hint = caches.warm_start("tune", args) if dist is None else None
+    job, theta0 = _job(args)
+    tuner = run.make_tuner(job)
     state = tuner.initial_state(theta0)
     ckpt = out / CHECKPOINT
     if args.resume:
-        import warnings
-
-        from .tuner import DeviceCountWarning, fingerprint, load_checkpoint
-
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", DeviceCountWarning)
-            state = load_checkpoint(ckpt, state, fingerprint(problem, settings))
-        for w in caught:
-            if issubclass(w.category, DeviceCountWarning):
-                print(f"nsi-jax: warning: {w.message}", file=sys.stderr)
-            else:  # anything else as Python shows it
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        state = run.resume_state(tuner, state, ckpt)
     elif writer:
-        base._check_out_dir(out, args.overwrite)
-
-    print(
-        f"nsi-jax tune: robot={robot.name} param={args.param} ({param.num_params()} free) "
-        + (f"family={family} " if family is not None else "")
-        + f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
-        f"heldout={settings.heldout} horizon={spec.timing.duration_s:g} s "
-        + (
-            f"gradient=reverse (checkpoint per {obj.reverse_remat(problem, settings.batch)}) "
-            if settings.mode == "reverse"
-            else "gradient=forward "
-        )
-        + f"devices={len(jax.devices())} cache={cache_root or 'off'}"
-        + (f" process {jax.process_index()} of {jax.process_count()}" if dist else "")
-        + (f" resuming at step {state.step}" if args.resume else ""),
-        flush=True,
-    )
-    bar = _bar(settings.steps, state.step, enabled=not args.no_progress and writer)
-    timings = {"first_step_incl_compile_s": None}
-
-    def on_step(st, entry):
-        if timings["first_step_incl_compile_s"] is None:
-            timings["first_step_incl_compile_s"] = entry["wall_s"]
-            bar.set_description("tuning")
-        post = {"loss": f"{entry['loss']:.4g}" if entry["loss"] is not None else "nan"}
-        if "heldout_loss" in entry:
-            post["held-out"] = f"{entry['heldout_loss']:.4g}"
-        bar.set_postfix(post, refresh=False)
-        bar.update(1)
-
-    from nsi_jax.report import preload_plotting
-
-    preload_plotting()  # loss.png and before_after.png are drawn after the run
+        options.check_out_dir(out, args.overwrite)
+    print(_start_line(args, job, tuner, state, cache_root, dist), flush=True)
     try:
-        state = tuner.run(state, checkpoint=ckpt, on_step=on_step)
+        state, timings = run.run_steps(tuner, state, ckpt, progress=not args.no_progress and writer)
     except TuneInterrupted as e:
-        bar.close()
         print(f"nsi-jax: {e}; resume with: nsi-jax {_resume_command(args)}", file=sys.stderr)
         return 130
-    finally:
-        bar.close()
     try:
-        # held-out before (the start gains) and after (the best θ), same episodes
-        loss_before, res_before = tuner.evaluate(theta0)
-        loss_after, res_after = tuner.evaluate(state.best_theta)
+        held = run.evaluate(tuner, theta0, state)
         if not writer:  # process 0 writes (then _tune_command tells us); we leave when it is done
             distributed.finish(True)
             return 0
-        before = report.summary(loss_before, res_before.metrics)
-        after = report.summary(loss_after, res_after.metrics)
-        print(report.table(before, after))
-        tuned = tuner.gains(state.best_theta)
-        on_bounds = at_bounds(param, state.best_theta)
-        if on_bounds:
-            print(
-                "on a bound (the tune traded these away or wanted more than the bounds allow): "
-                + "; ".join(on_bounds)
-            )
-        provenance = {
-            "nsi_jax": nsi_jax.__version__,
-            "tool": "nsi-jax tune",
-            "seed": settings.seed,
-            "heldout_seed": settings.heldout_seed,
-            "settings": settings.to_dict(),
-            "parameterization": {"kind": param.kind, "freeze": sorted(param.freeze)},
-            **({"family": family, "family_options": family_options} if family is not None else {}),
-            "risk": args.risk,
-            "best_step": state.best_step,
-            "spec": spec.to_dict(),
-            "objective": objective.to_dict(),
-            "heldout": {"before": before, "after": after},
-            "at_bounds": on_bounds,
-        }
-        provenance = json.loads(json.dumps(_jsonable(provenance)))
-        paths = []
-        save_gains(out / "gains.yaml", tuned, robot, overwrite=True, meta=provenance)
-        paths.append("gains.yaml")
-        doc = {
-            "heldout": {"before": before, "after": after},
-            "best_step": state.best_step,
-            "skipped_steps": state.skipped,
-            "history": state.history,
-            "settings": settings.to_dict(),
-            "robot": robot.name,
-            "versions": versions(),
-            "devices": [str(d) for d in jax.devices()],
-            "timings_s": {
-                "process": time.perf_counter() - t_process,
-                "tuning_loop": state.wall_s,
-                **timings,
-            },
-        }
-        _write_text(out / "metrics.json", json.dumps(_jsonable(doc), indent=2) + "\n")
-        paths.append("metrics.json")
-        report.save_png(report.loss_figure(state.history), out / "loss.png")
-        report.save_png(
-            report.before_after_figure(res_before, res_after, ("start gains", "tuned")),
-            out / "before_after.png",
-        )
-        paths += ["loss.png", "before_after.png"]
-        base.remember_programs(hint)
+        paths = run.write_outputs(out, job, tuner, state, held, timings, t_process)
+        caches.remember_programs(hint)
+        before, after = held.loss_before, held.loss_after
         print(
-            f"held-out loss {loss_before:.4g} -> {loss_after:.4g} "
-            f"({100 * (loss_after - loss_before) / loss_before:+.0f} %), best at step "
+            f"held-out loss {before:.4g} -> {after:.4g} "
+            f"({100 * (after - before) / before:+.0f} %), best at step "
             f"{state.best_step}; {time.perf_counter() - t_process:.0f} s; wrote {', '.join(paths)} "
             f"to {out}"
         )
@@ -379,6 +219,122 @@ def _tune(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+
+
+def _join_processes(args: argparse.Namespace, out: Path):
+    """With several processes, join them (before anything touches JAX; exit 2 if they do not
+    join). Returns the processes' spec (None for one) and whether this process writes."""
+    from .tuner import CHECKPOINT
+
+    dist = distributed.spec_from_args(args)
+    if dist is None:
+        return None, True
+    distributed.setup(dist, after_failure=lambda: _after_peer_failure(args, out))
+    if args.resume:
+        distributed.check_same_file(
+            "--resume",
+            out / CHECKPOINT,
+            "--out must be a folder every process sees (a shared file system), or copy "
+            "the checkpoint there",
+        )
+    return dist, distributed.is_writer()
+
+
+def _job(args: argparse.Namespace):
+    """The :class:`tuning.run.TuneJob` of the command line and its start θ (errors name the
+    option)."""
+    from nsi_jax.errors import ConfigError
+
+    from . import objective as obj
+    from .params import Parameterization
+    from .run import TuneJob
+    from .tuner import TuneSettings
+
+    robot = options.load_robot(args.robot)
+    spec = options.load_spec_arg(args, robot, obj.DEFAULT_SPEC)
+    objective = obj.ObjectiveSpec()
+    if args.objective is not None:
+        try:
+            objective = obj.ObjectiveSpec.from_yaml(args.objective)
+        except ConfigError as e:
+            raise ConfigError(f"--objective: {e}") from e
+    frozen = tuple(g.strip() for g in args.freeze.split(",") if g.strip())
+    family = getattr(args, "family", None)
+    try:
+        param = Parameterization.for_robot(robot, kind=args.param, freeze=frozen, family=family)
+    except ConfigError as e:
+        raise ConfigError(f"--param/--freeze: {e}") from e
+    family_options = _resolved_family_options(args, family)
+    start = _start_gains(args, robot, family)
+    try:
+        theta0 = param.init_theta(start)
+    except ConfigError as e:
+        raise ConfigError(f"--gains: {e}") from e
+    settings = TuneSettings(
+        steps=args.steps,
+        batch=args.batch,
+        heldout=args.heldout,
+        eval_every=args.eval_every,
+        learning_rate=args.lr,
+        seed=args.seed,
+        mode=args.mode,
+    )
+    job = TuneJob(robot, spec, objective, param, settings, start, args.risk, family, family_options)
+    return job, theta0
+
+
+def _resolved_family_options(args: argparse.Namespace, family: str | None):
+    """``--family-options`` resolved against the family's defaults (None without --for)."""
+    if family is None:
+        return None
+    from nsi_jax import families
+    from nsi_jax.errors import ConfigError
+
+    try:
+        return families.resolve_options(family, _family_options_arg(args))
+    except ConfigError as e:
+        raise ConfigError(f"--family-options: {e}") from e
+
+
+def _start_gains(args: argparse.Namespace, robot, family: str | None):
+    """The gains the tune starts from: ``--gains`` (converted to the family's law with --for),
+    else the defaults (the family's own with --for)."""
+    if family is None:
+        return options.load_gains_arg(args, robot)
+    from nsi_jax import families
+
+    if args.gains is None:
+        start = families.family_default_gains(family, robot)[0]
+    else:
+        start = _family_start(args.gains, robot, family)
+    for issue in families.family_gains_check(family, start):
+        print(f"nsi-jax: warning: --gains: {issue}; projected onto {family}", file=sys.stderr)
+    return start
+
+
+def _start_line(args: argparse.Namespace, job, tuner, state, cache_root, dist) -> str:
+    """The line a tune starts with: what it tunes, how, on what."""
+    import jax
+
+    from . import objective as obj
+
+    settings, family = job.settings, job.family
+    remat = obj.reverse_remat(tuner.problem, settings.batch) if settings.mode == "reverse" else 0
+    return (
+        f"nsi-jax tune: robot={job.robot.name} param={args.param} "
+        f"({job.param.num_params()} free) "
+        + (f"family={family} " if family is not None else "")
+        + f"risk={args.risk} steps={settings.steps} batch={settings.batch} "
+        f"heldout={settings.heldout} horizon={job.spec.timing.duration_s:g} s "
+        + (
+            f"gradient=reverse (checkpoint per {remat}) "
+            if settings.mode == "reverse"
+            else "gradient=forward "
+        )
+        + f"devices={len(jax.devices())} cache={cache_root or 'off'}"
+        + (f" process {jax.process_index()} of {jax.process_count()}" if dist else "")
+        + (f" resuming at step {state.step}" if args.resume else "")
+    )
 
 
 def _after_peer_failure(args, out: Path) -> str:
@@ -425,20 +381,6 @@ def _resume_command(args) -> str:
     """The command line that resumes this tune (the user's own, with --resume)."""
     argv = " ".join(sys.argv[1:]) if sys.argv[1:] else f"tune --out {args.out}"
     return argv if "--resume" in argv else argv + " --resume"
-
-
-def _bar(total: int, initial: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total,
-        initial=initial,
-        unit="step",
-        desc="compiling + first step",
-        disable=not enabled,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
 
 
 def add_check(sub) -> None:
@@ -498,9 +440,9 @@ def _check(args: argparse.Namespace) -> int:
             "--record: needs a canonical gains file and the margins (no --no-margins)"
         )
     t0 = time.perf_counter()
-    base.setup_compilation_cache(not args.no_cache)
-    hint = base.warm_start("check", args)
-    robot = base._load_robot(args.robot)
+    caches.setup_compilation_cache(not args.no_cache)
+    hint = caches.warm_start("check", args)
+    robot = options.load_robot(args.robot)
     src = chk.load_source(args.file, robot, args.format)
     ho = chk.heldout_setup(src.provenance, args.episodes, args.seed)
     law = src.family or "nsi_jax"
@@ -535,13 +477,13 @@ def _check(args: argparse.Namespace) -> int:
             chk.record_margins(src, robot, m)
             print(f"recorded the margins in {src.path} (meta.margins)")
     if args.json is not None:
-        from nsi_jax.gains_io import _write_text_atomic
-        from nsi_jax.report import _jsonable
+        from nsi_jax.gains_io import write_text_atomic
+        from nsi_jax.report import jsonable
 
-        _write_text_atomic(
-            Path(args.json).expanduser(), json.dumps(_jsonable(doc), indent=2) + "\n", False
+        write_text_atomic(
+            Path(args.json).expanduser(), json.dumps(jsonable(doc), indent=2) + "\n", False
         )
-    base.remember_programs(hint)
+    caches.remember_programs(hint)
     print(f"checked in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -554,20 +496,26 @@ def report_table(summary) -> str:
     )
 
 
-def _extend(sub) -> None:
+def _commands(sub) -> None:
     add_tune(sub)
     add_check(sub)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    base.BENCHMARKS.setdefault("tune", "tuning.benchmark")
-    base.BENCHMARKS.setdefault("grad", "tuning.bench_grad")
-    base.BENCHMARKS.setdefault("sweep", "tuning.sweep")
-    from nsi_jax.robot_formats import commands
+EXTENSION = base.Extension(
+    commands=_commands,
+    benchmarks={
+        "tune": "tuning.benchmark",
+        "grad": "tuning.bench_grad",
+        "sweep": "tuning.sweep",
+    },
+    assessors=("tuning.check:conversion_cost",),
+)
+"""What tuning adds to nsi_jax's command line."""
 
-    if "tuning.check:conversion_cost" not in commands.ASSESSORS:
-        commands.ASSESSORS.append("tuning.check:conversion_cost")
-    return base.main(argv, extend=_extend)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """nsi_jax's :func:`~nsi_jax.cli.main` with :data:`EXTENSION`."""
+    return base.main(argv, extensions=(EXTENSION,))
 
 
 def run() -> None:

@@ -300,7 +300,9 @@ def _compact(v) -> str:
     return str(v)
 
 
-def _check_destination(p: Path, force: bool) -> None:
+def check_destination(p: Path, force: bool) -> None:
+    """Refuse an ``-o`` file path whose folder is missing or unwritable, a folder, or an
+    existing file (unless ``force``)."""
     if not p.parent.is_dir():
         raise ConfigError(f"-o: folder '{p.parent}' does not exist; create it first")
     if p.is_dir():
@@ -331,12 +333,12 @@ def write(
         (without ``clip``), any change with ``strict``, an existing ``path`` without
         ``force``, an unwritable destination. Nothing is left behind on error.
     """
-    from ..gains_io import _write_text_atomic
+    from ..gains_io import write_text_atomic
 
     mod = format_module(rsg.family)
     mod.check_robot(robot)
     p = Path(path).expanduser()
-    _check_destination(p, force)
+    check_destination(p, force)
     rsg.gains.validate(robot.n)
     params, changes, notes = to_params(rsg, robot)
     for k, v in params.items():
@@ -367,7 +369,7 @@ def write(
     doc = {rsg.controller_name: {"ros__parameters": nest(params)}}
     text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=False, width=100)
     try:
-        _write_text_atomic(p, text, overwrite=force)
+        write_text_atomic(p, text, overwrite=force)
     except FileExistsError:
         raise ConfigError(
             f"-o: '{p}' exists; choose another path or pass --force to replace it"

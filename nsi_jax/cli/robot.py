@@ -1,21 +1,91 @@
-"""Text of ``nsi-jax robot inspect`` and the ``robot.yaml`` of ``nsi-jax robot init``.
-
-:func:`format_report` prints what :func:`nsi_jax.load_robot` understood of a model (its
-:class:`~nsi_jax.robot_plant.LoadReport`); :func:`robot_yaml` writes the metadata file that makes
-the same load repeatable (``load_robot("path/to/robot.yaml")``).
+"""``nsi-jax robot inspect`` (what :func:`nsi_jax.load_robot` understood of a model, its
+:class:`~nsi_jax.robot_plant.LoadReport`, as text) and ``nsi-jax robot init`` (the
+``robot.yaml`` that makes the same load repeatable: ``load_robot("path/to/robot.yaml")``).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import yaml
+from nsi_jax.errors import ConfigError
 
-from .errors import ConfigError
-from .robot import Robot
+from . import options
+
+if TYPE_CHECKING:
+    from nsi_jax.robot import Robot
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    print(format_report(options.robot_from_args(args)))
+    return 0
+
+
+def _init(args: argparse.Namespace) -> int:
+    out = Path(args.output).expanduser()
+    if out.exists() and not args.force:  # before loading anything
+        raise ConfigError(
+            f"-o: '{out}' exists; choose another path or pass --force to overwrite it"
+        )
+    robot = options.robot_from_args(args)
+    if args.velocity_limits is not None:
+        if len(args.velocity_limits) != robot.n:
+            raise ConfigError(
+                f"--velocity-limits: {robot.n} values (one per arm joint), got "
+                f"{len(args.velocity_limits)}"
+            )
+        import dataclasses
+
+        import numpy as np
+
+        robot = dataclasses.replace(robot, velocity_limits=np.asarray(args.velocity_limits, float))
+    path = write_robot_yaml(robot, out, force=args.force, name=args.name)
+    print(f"wrote {path} (load it with --robot {path})")
+    return 0
+
+
+def add(sub) -> None:
+    """Add ``robot inspect`` and ``robot init`` to the sub-parsers ``sub``."""
+    s = sub.add_parser(
+        "robot",
+        help="inspect an MJCF arm, or write its robot.yaml",
+        description="Show how nsi_jax reads a robot model, or write the robot.yaml for it.",
+    )
+    rs = s.add_subparsers(dest="robot_command", required=True)
+    i = rs.add_parser(
+        "inspect",
+        help="print arm joints, held joints, limits and their sources, neutralized actuators",
+        description="Print what load_robot understood: arm joints, held joints, torque and "
+        "velocity limits with where each came from, neutralized actuators, disabled contacts, "
+        "end-effector frame, total mass, manipulability at q0, warnings.",
+    )
+    i.add_argument("robot", help="built-in name, robot.yaml, folder or MJCF .xml")
+    options.add_robot_args(i, default=None)
+    i.set_defaults(func=_inspect)
+    n = rs.add_parser(
+        "init",
+        help="write the robot.yaml of an MJCF arm",
+        description="Load an MJCF arm as `robot inspect` does and write its robot.yaml "
+        "(atomic write; an existing file is kept unless --force).",
+    )
+    n.add_argument("robot", help="MJCF .xml (or robot.yaml, folder, built-in name)")
+    options.add_robot_args(n, default=None)
+    n.add_argument("-o", "--output", required=True, help="robot.yaml to write")
+    n.add_argument("--force", action="store_true", help="overwrite an existing -o file")
+    n.add_argument("--name", default=None, help="robot name (default: the model file's stem)")
+    n.add_argument(
+        "--velocity-limits",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="RAD_S",
+        help="velocity limits [rad/s], one per arm joint",
+    )
+    n.set_defaults(func=_init)
 
 
 def _num(x: float) -> str:
@@ -132,7 +202,9 @@ def robot_metadata(robot: Robot, yaml_path: Path, name: str | None = None) -> di
 def write_robot_yaml(robot: Robot, path: str | Path, force: bool = False, name: str | None = None):
     """Write :func:`robot_metadata` to ``path`` atomically; refuse an existing file unless
     ``force``."""
-    from .report import atomic_write
+    import yaml
+
+    from nsi_jax.report import atomic_write
 
     p = Path(path).expanduser()
     if p.exists() and not force:
