@@ -86,7 +86,6 @@ from . import linalg as la
 
 __all__ = [
     "BASIS_KINDS",
-    "COFACTOR_METHODS",
     "EPS_PROJECTOR",
     "FADE_RATIO_MAX_VOLUME",
     "SCALE_MAX_VOLUME",
@@ -144,16 +143,6 @@ BASIS_KINDS: tuple[str, ...] = (
 )
 """Kinds accepted by :func:`basis`."""
 
-COFACTOR_METHODS: tuple[str, ...] = (
-    "expansion",
-    "expansion_gather",
-    "minors_det",
-    "separate_det",
-    "lu_adjugate",
-)
-"""Implementations of :func:`basis_cofactor`; see its docstring and
-``python -m nsi_jax.benchmarks.nullspace``."""
-
 
 # ---------------------------------------------------------------------------------------------
 # static index tables (Python, computed once per shape)
@@ -170,29 +159,6 @@ def _redundancy(J: jax.Array) -> tuple[int, int, int]:
     if n < m:
         raise ValueError(f"J of shape {J.shape} has fewer columns than rows: no redundancy.")
     return m, n, n - m
-
-
-@functools.cache
-def _laplace_tables(m: int) -> tuple[tuple[tuple[int, ...], ...], ...]:
-    """Index tables of the row-by-row Laplace expansion of an m×(m+1) matrix.
-
-    Level k (k = 2..m) holds the k×k minors on rows 0..k−1 for every k-subset S of the m+1
-    columns (lexicographic). Each is ``Σ_t (−1)^{k−1+t} A[k−1, S_t] · minor_{k−1}(S ∖ S_t)``.
-    Returns, per level, (column indices, previous-level indices, signs), each (C(m+1,k), k).
-    """
-    cols = range(m + 1)
-    prev_index = {s: i for i, s in enumerate(itertools.combinations(cols, 1))}
-    levels = []
-    for k in range(2, m + 1):
-        subsets = list(itertools.combinations(cols, k))
-        col_idx, prv_idx, signs = [], [], []
-        for s in subsets:
-            col_idx.append(s)
-            prv_idx.append(tuple(prev_index[s[:t] + s[t + 1 :]] for t in range(k)))
-            signs.append(tuple((-1) ** (k - 1 + t) for t in range(k)))
-        levels.append((tuple(col_idx), tuple(prv_idx), tuple(signs)))
-        prev_index = {s: i for i, s in enumerate(subsets)}
-    return tuple(levels)
 
 
 def _inverse_permutation(perm: tuple[int, ...]) -> jax.Array:
@@ -218,8 +184,7 @@ def _laplace_program(p: int, q: int) -> tuple[tuple[tuple[tuple[int, int, int], 
 
     Level k = 2..p holds, for every k-subset S of the q columns (lexicographic), the minor on
     rows 0..k−1 and columns S as the terms (sign, column S_t, position of S ∖ S_t in level k−1)
-    of ``Σ_t (−1)^{k−1+t} A[k−1, S_t] · minor_{k−1}(S ∖ S_t)`` (same recursion as
-    :func:`_laplace_tables`).
+    of ``Σ_t (−1)^{k−1+t} A[k−1, S_t] · minor_{k−1}(S ∖ S_t)``.
     """
     cols = range(q)
     prev_pos = {s: i for i, s in enumerate(itertools.combinations(cols, 1))}
@@ -320,69 +285,27 @@ def _minors_expansion_jvp(primals, tangents):
     return _minors_expansion(A), jnp.einsum("ikj,kj->i", D, dA)
 
 
-def _minors_expansion_gather(A: jax.Array) -> jax.Array:
-    """Same as :func:`_minors_expansion`, vectorized per level with static index gathers
-    (a compact graph: faster to compile, slower to run)."""
-    m = A.shape[0]
-    minors = A[0]
-    for col_idx, prv_idx, signs in _laplace_tables(m):
-        col_idx_a = jnp.asarray(col_idx)
-        prv_idx_a = jnp.asarray(prv_idx)
-        signs_a = jnp.asarray(signs, dtype=A.dtype)
-        row = A[col_idx_a.shape[1] - 1]
-        minors = jnp.sum(signs_a * row[col_idx_a] * minors[prv_idx_a], axis=-1)
-    return minors[::-1]
-
-
-def _minors_stacked_det(A: jax.Array) -> jax.Array:
-    """Same as :func:`_minors_expansion` by ONE batched ``jnp.linalg.det`` of the stacked
-    (m+1, m, m) minors gathered by a static index array."""
-    m = A.shape[0]
-    idx = jnp.asarray([[j for j in range(m + 1) if j != i] for i in range(m + 1)])
-    minors = jnp.transpose(A[:, idx], (1, 0, 2))  # (m+1, m, m)
-    return jnp.linalg.det(minors)
-
-
-def _minors_separate_det(A: jax.Array) -> jax.Array:
-    """Same by m+1 separate ``jnp.delete`` + ``jnp.linalg.det`` calls (the slow baseline
-    measured at batch 1024; kept for the benchmark only)."""
-    m = A.shape[0]
-    return jnp.stack([jnp.linalg.det(jnp.delete(A, i, axis=1)) for i in range(m + 1)])
-
-
-def _cofactors_lu_adjugate(A: jax.Array) -> jax.Array:
-    """Signed cofactors from ONE LU: ``z = ∂ det([A; w]) / ∂w`` (det is linear in the appended
-    row w, so this is the last row of the cofactor matrix, independent of w; jax's det
-    derivative is a cofactor solve from one LU that stays exact at rank n−1, as here with
-    w = 0). Value exact; not polynomial (pivot divisions inside), so derivatives of z are not
-    guaranteed finite at singular A."""
-    w0 = jnp.zeros((A.shape[1],), A.dtype)
-    return jax.grad(lambda w: jnp.linalg.det(jnp.concatenate([A, w[None, :]], axis=0)))(w0)
-
-
-def basis_cofactor(J: jax.Array, method: str = "expansion") -> jax.Array:
+def basis_cofactor(J: jax.Array) -> jax.Array:
     """Cofactor null-space basis for one redundant degree of freedom (the source's Z basis 1).
 
     ``z_i = (−1)^{n+i} det(J_i)``, i = 1..n (1-based), J_i = J without column i. Then
     ``det([J; w]) = w·z`` for every row w, hence ``J zᵀ = 0``, and ``‖z‖² = det(J Jᵀ)``
     (Cauchy–Binet): z shrinks to 0 at a kinematic singularity.
 
+    Computed by an explicit Laplace expansion written out on the scalar entries, a polynomial
+    in J (finite derivatives of every order everywhere, including singular J) and the fastest
+    of the implementations ``python -m nsi_jax.benchmarks.nullspace`` compares at batch 1024,
+    forward and reverse (the others: :mod:`nsi_jax.benchmarks.cofactors`).
+
     Args:
       J: task Jacobian, shape (m, m+1) (m = 6: (6, 7)). Any units; z has units of the
         product of one entry per row (m³ for a [linear m/rad; angular 1/rad] Jacobian).
-      method: static. ``"expansion"`` (default): explicit Laplace expansion written out on the
-        scalar entries, a polynomial in J (finite derivatives of every order everywhere,
-        including singular J) and the fastest at batch 1024, forward and reverse.
-        ``"expansion_gather"``: the same polynomial vectorized with static gathers (compiles
-        faster, runs slower). ``"minors_det"``: one batched ``det`` of the stacked minors.
-        ``"separate_det"``: n separate delete+det calls (slow; benchmark baseline).
-        ``"lu_adjugate"``: all cofactors from one LU of ``[J; 0]``.
 
     Returns:
       Z of shape (1, n).
 
     Raises:
-      ValueError: if r = n − m ≠ 1 (static shapes) or the method is unknown.
+      ValueError: if r = n − m ≠ 1 (static shapes).
     """
     _, n, r = _redundancy(J)
     if r != 1:
@@ -390,18 +313,7 @@ def basis_cofactor(J: jax.Array, method: str = "expansion") -> jax.Array:
             f"basis_cofactor needs exactly one redundant joint (J of shape (m, m+1)); got J of "
             f"shape {J.shape} (r = {r}). Use basis_partitioned_scaled or basis(J, 'auto')."
         )
-    if method == "lu_adjugate":
-        return _cofactors_lu_adjugate(J)[None, :]
-    if method == "expansion":
-        d = _minors_expansion(J)
-    elif method == "expansion_gather":
-        d = _minors_expansion_gather(J)
-    elif method == "minors_det":
-        d = _minors_stacked_det(J)
-    elif method == "separate_det":
-        d = _minors_separate_det(J)
-    else:
-        raise ValueError(f"unknown cofactor method {method!r}; choose from {COFACTOR_METHODS}")
+    d = _minors_expansion(J)
     return (jnp.asarray(_cofactor_signs(n), J.dtype) * d)[None, :]
 
 

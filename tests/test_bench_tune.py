@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from nsi_jax.errors import ConfigError
-from tuning import benchmark as bt
+from tuning.benchmarks import tune as bt
 
 
 def test_defaults_and_quick():

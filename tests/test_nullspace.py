@@ -28,6 +28,7 @@ def _x64():
 
 import nsi_jax  # noqa: E402
 from nsi_jax import nullspace as ns  # noqa: E402
+from nsi_jax.benchmarks import cofactors  # noqa: E402
 
 KINDS = ("cofactor", "partitioned", "partitioned_scaled", "orthonormal", "auto")  # auto: max_volume
 # for r ≥ 2 (checked in test_finite_at_singular_jacobian, so not compiled twice here)
@@ -88,7 +89,7 @@ def jit_all(kind: str):
 
 @functools.cache
 def jit_cofactor(method: str):
-    return jax.jit(lambda J: ns.basis_cofactor(J, method))
+    return jax.jit(lambda J: cofactors.basis_cofactor(J, method))
 
 
 def jit_pdyn(kind: str, eps: float = ns.EPS_PROJECTOR):
@@ -107,7 +108,7 @@ both_partitioned = jax.jit(
 # ---- bases ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", ns.COFACTOR_METHODS)
+@pytest.mark.parametrize("method", cofactors.COFACTOR_METHODS)
 def test_cofactor_equals_definition(method):
     """Every cofactor implementation equals the numpy definition to 1e-12 relative (float64;
     6×6 dets of O(1) entries, exact up to rounding)."""
@@ -693,4 +694,4 @@ def test_errors():
     with pytest.raises(ValueError, match="fewer columns"):
         ns.basis(np.zeros((6, 5)))
     with pytest.raises(ValueError, match="unknown cofactor method"):
-        ns.basis_cofactor(np.zeros((6, 7)), "nope")
+        cofactors.basis_cofactor(np.zeros((6, 7)), "nope")

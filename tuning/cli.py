@@ -504,9 +504,9 @@ def _commands(sub) -> None:
 EXTENSION = base.Extension(
     commands=_commands,
     benchmarks={
-        "tune": "tuning.benchmark",
-        "grad": "tuning.bench_grad",
-        "sweep": "tuning.sweep",
+        "tune": "tuning.benchmarks.tune",
+        "grad": "tuning.benchmarks.grad",
+        "sweep": "tuning.benchmarks.sweep",
     },
     assessors=("tuning.check:conversion_cost",),
 )

@@ -216,8 +216,10 @@ def _tuning_source() -> str:
 
     from nsi_jax.program_cache import package_digest
 
-    untraced = ("cli.py", "report.py", "benchmark.py", "bench_grad.py", "sweep.py")
-    return package_digest(Path(__file__).resolve().parent, skip_names=untraced)
+    untraced = ("cli.py", "run.py", "report.py")  # the command line, its steps, the reports
+    return package_digest(
+        Path(__file__).resolve().parent, skip_names=untraced, skip_dirs=("benchmarks",)
+    )
 
 
 _TUNING_SOURCE = _tuning_source()

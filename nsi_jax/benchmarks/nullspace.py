@@ -32,13 +32,14 @@ import numpy as np
 
 import nsi_jax  # noqa: F401  (sets the fast-CPU XLA flag before jax starts)
 from nsi_jax import nullspace as ns
+from nsi_jax.benchmarks import cofactors
 
 BASES: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "cofactor/expansion": lambda J: ns.basis_cofactor(J, "expansion"),
-    "cofactor/expansion_gather": lambda J: ns.basis_cofactor(J, "expansion_gather"),
-    "cofactor/minors_det": lambda J: ns.basis_cofactor(J, "minors_det"),
-    "cofactor/separate_det": lambda J: ns.basis_cofactor(J, "separate_det"),
-    "cofactor/lu_adjugate": lambda J: ns.basis_cofactor(J, "lu_adjugate"),
+    "cofactor/expansion": lambda J: cofactors.basis_cofactor(J, "expansion"),
+    "cofactor/expansion_gather": lambda J: cofactors.basis_cofactor(J, "expansion_gather"),
+    "cofactor/minors_det": lambda J: cofactors.basis_cofactor(J, "minors_det"),
+    "cofactor/separate_det": lambda J: cofactors.basis_cofactor(J, "separate_det"),
+    "cofactor/lu_adjugate": lambda J: cofactors.basis_cofactor(J, "lu_adjugate"),
     "partitioned (solve)": ns.basis_partitioned,
     "partitioned_scaled": ns.basis_partitioned_scaled,
     "orthonormal (QR)": lambda J: ns.basis_orthonormal(J, "qr"),

@@ -24,8 +24,8 @@ def sweep(robot, scales, episodes: int, seed: int):
     import nsi_jax
     from nsi_jax import engine
 
-    from . import objective as ob
-    from .params import Parameterization
+    from .. import objective as ob
+    from ..params import Parameterization
 
     problem = ob.make_problem(robot, Parameterization.for_robot(robot), ob.DEFAULT_SPEC)
     rows = []

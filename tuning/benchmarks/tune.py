@@ -165,7 +165,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         for name, value in QUICK.items():
             if f"--{name.replace('_', '-')}" not in given:
                 setattr(args, name, value)
-    from .tuner import TuneSettings  # imports jax, creates no array
+    from ..tuner import TuneSettings  # imports jax, creates no array
 
     defaults = TuneSettings()
     if args.batch is None:
@@ -494,7 +494,7 @@ def forward_program(ctx: Context):
     the serialized-program cache (a fresh object: its load/compile is the caller's cost)."""
     from nsi_jax.program_cache import CachedProgram, program_jit
 
-    from .objective import loss_fn
+    from ..objective import loss_fn
 
     p = ctx.problem
     return CachedProgram(
@@ -536,7 +536,7 @@ class BlackBox:
 
         from nsi_jax import engine
 
-        from .tuner import place
+        from ..tuner import place
 
         self.place = place
         self.ctx, self.run = ctx, run
@@ -586,8 +586,8 @@ def run_gradient(ctx: Context, trace: Trace) -> Trace:
     import jax
     import numpy as np
 
-    from . import adam as adam_lib
-    from .tuner import Tuner, optimizer
+    from .. import adam as adam_lib
+    from ..tuner import Tuner, optimizer
 
     run = Run(ctx, trace)
     s = ctx.settings
@@ -697,8 +697,8 @@ def run_fd(ctx: Context, trace: Trace) -> Trace:
     import jax
     import numpy as np
 
-    from . import adam as adam_lib
-    from .tuner import optimizer
+    from .. import adam as adam_lib
+    from ..tuner import optimizer
 
     run = Run(ctx, trace)
     bb = BlackBox(ctx, run)
@@ -788,13 +788,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from nsi_jax.episodes import push_body_ids
 
     root = cache.enable() if not args.no_cache else None
-    import jax
-
-    from nsi_jax.report import jsonable, versions, write_text
-
-    from . import objective as obj
-    from .params import Parameterization
-    from .tuner import Tuner, TuneSettings, place
+    from .. import objective as obj
+    from ..tuner import TuneSettings
 
     cma = load_cma() if "cma" in args.method_list else None
     robot = nsi_jax.load_robot(args.robot)
@@ -816,69 +811,88 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"cache={root or 'off'}",
         flush=True,
     )
-    program_dir = cache.program_dir()
     traces: list[Trace] = []
     setup: dict[str, Any] = {}
     for kind in args.kinds:
-        param = Parameterization.for_robot(robot, kind=kind)
-        problem = obj.make_problem(robot, param, spec)
-        # θ₀ placed like a jitted update's output (tuner.place): a program called first with
-        # uncommitted and then with committed inputs is compiled twice (the sharding is part
-        # of the lowered program, hence of the XLA cache key)
-        theta0 = place(param.init_theta(nsi_jax.Gains.default(robot)))
-        evaluator = Tuner(problem, settings, program_dir=program_dir)
-        t0 = time.perf_counter()
-        start_loss, _ = evaluator.evaluate(theta0)  # compiles the held-out program (untimed)
-        setup[kind] = {
-            "free_params": param.num_params(),
-            "start_loss": start_loss,
-            "first_heldout_eval_s": time.perf_counter() - t0,
-        }
+        setup[kind] = _run_kind(args, kind, robot, spec, settings, cma, traces)
+    doc = _report(args, traces, setup, load0, t_process)
+    _write(out, args, doc, traces, robot, spec, cma, t_process)
+    return 0
+
+
+def _run_kind(args, kind: str, robot, spec, settings, cma, traces: list[Trace]) -> dict:
+    """Every method of ``args`` on one parameterization (traces appended to ``traces``);
+    returns its setup figures (free parameters, start loss, first evaluation, prewarm)."""
+    import nsi_jax
+    from nsi_jax import cache
+
+    from .. import objective as obj
+    from ..params import Parameterization
+    from ..tuner import Tuner, place
+
+    program_dir = cache.program_dir()
+    param = Parameterization.for_robot(robot, kind=kind)
+    problem = obj.make_problem(robot, param, spec)
+    # θ₀ placed like a jitted update's output (tuner.place): a program called first with
+    # uncommitted and then with committed inputs is compiled twice (the sharding is part
+    # of the lowered program, hence of the XLA cache key)
+    theta0 = place(param.init_theta(nsi_jax.Gains.default(robot)))
+    evaluator = Tuner(problem, settings, program_dir=program_dir)
+    t0 = time.perf_counter()
+    start_loss, _ = evaluator.evaluate(theta0)  # compiles the held-out program (untimed)
+    setup = {
+        "free_params": param.num_params(),
+        "start_loss": start_loss,
+        "first_heldout_eval_s": time.perf_counter() - t0,
+    }
+    print(
+        f"[{kind}] {param.num_params()} free parameters; held-out loss of the start "
+        f"gains {start_loss:.4g} ({setup['first_heldout_eval_s']:.1f} s)",
+        flush=True,
+    )
+    ctx = Context(
+        problem=problem,
+        settings=settings,
+        theta0=theta0,
+        evaluate=lambda th, ev=evaluator: ev.evaluate(th)[0],
+        start_loss=start_loss,
+        budget_s=args.budget_s,
+        eval_every_s=args.eval_every_s,
+        sigma0=args.sigma0,
+        fd_step=args.fd_step,
+        program_dir=program_dir,
+    )
+    if not args.no_prewarm:
+        setup["prewarm"] = prewarm(ctx, evaluator, "gradient" in args.method_list)
+        print(f"[{kind}] prewarm (untimed): {_prewarm_text(setup['prewarm'])}", flush=True)
+    for method in args.method_list:
+        if method == "cma" and cma is None:
+            continue
+        trace = Trace(method, kind)
+        t_m = time.perf_counter()
+        if method == "gradient":
+            run_gradient(ctx, trace)
+        elif method == "cma":
+            run_cma(ctx, trace, cma)
+        elif method == "random":
+            run_random(ctx, trace)
+        else:
+            run_fd(ctx, trace)
+        traces.append(trace)
         print(
-            f"[{kind}] {param.num_params()} free parameters; held-out loss of the start "
-            f"gains {start_loss:.4g} ({setup[kind]['first_heldout_eval_s']:.1f} s)",
+            f"[{kind}] {LABELS[method]}: held-out {trace.heldout[0]:.4g} → "
+            f"{trace.final:.4g} in {trace.total_wall:.1f} s, {trace.iterations} "
+            f"iterations, {trace.episodes[-1]} episodes, compile "
+            f"{_fmt(trace.compile_s, '.1f')} s ({trace.program_source}); "
+            f"{time.perf_counter() - t_m:.0f} s with held-out evaluation; load "
+            f"{trace.load_after[0]:.2f}",
             flush=True,
         )
-        ctx = Context(
-            problem=problem,
-            settings=settings,
-            theta0=theta0,
-            evaluate=lambda th, ev=evaluator: ev.evaluate(th)[0],
-            start_loss=start_loss,
-            budget_s=args.budget_s,
-            eval_every_s=args.eval_every_s,
-            sigma0=args.sigma0,
-            fd_step=args.fd_step,
-            program_dir=program_dir,
-        )
-        if not args.no_prewarm:
-            setup[kind]["prewarm"] = prewarm(ctx, evaluator, "gradient" in args.method_list)
-            print(
-                f"[{kind}] prewarm (untimed): {_prewarm_text(setup[kind]['prewarm'])}", flush=True
-            )
-        for method in args.method_list:
-            if method == "cma" and cma is None:
-                continue
-            trace = Trace(method, kind)
-            t_m = time.perf_counter()
-            if method == "gradient":
-                run_gradient(ctx, trace)
-            elif method == "cma":
-                run_cma(ctx, trace, cma)
-            elif method == "random":
-                run_random(ctx, trace)
-            else:
-                run_fd(ctx, trace)
-            traces.append(trace)
-            print(
-                f"[{kind}] {LABELS[method]}: held-out {trace.heldout[0]:.4g} → "
-                f"{trace.final:.4g} in {trace.total_wall:.1f} s, {trace.iterations} "
-                f"iterations, {trace.episodes[-1]} episodes, compile "
-                f"{_fmt(trace.compile_s, '.1f')} s ({trace.program_source}); "
-                f"{time.perf_counter() - t_m:.0f} s with held-out evaluation; load "
-                f"{trace.load_after[0]:.2f}",
-                flush=True,
-            )
+    return setup
+
+
+def _report(args, traces: list[Trace], setup: dict, load0, t_process: float) -> dict:
+    """Print the table and the verdicts; returns what the JSON file holds of them."""
     rows = summarize(traces)
     checks = verdicts(rows)
     for v in checks:
@@ -896,15 +910,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{' '.join(f'{x:.2f}' for x in load1)} on {os.cpu_count()} CPUs; "
         f"{time.perf_counter() - t_process:.0f} s in all"
     )
+    return {
+        "setup": setup,
+        "rows": rows,
+        "targets": checks,
+        "load_average": {"start": load0, "end": load1},
+    }
+
+
+def _write(out: Path, args, report: dict, traces, robot, spec, cma, t_process: float) -> None:
+    """The JSON file and the figure of the run."""
+    import jax
+
+    from nsi_jax.report import jsonable, versions, write_text
+
+    from ..report import save_png
+
     doc = {
         "settings": {k: v for k, v in vars(args).items() if k != "func"},
         "spec": spec.to_dict(),
         "robot": robot.name,
-        "setup": setup,
-        "rows": rows,
-        "targets": checks,
+        "setup": report["setup"],
+        "rows": report["rows"],
+        "targets": report["targets"],
         "traces": [t.to_dict() for t in traces],
-        "load_average": {"start": load0, "end": load1},
+        "load_average": report["load_average"],
         "cpus": os.cpu_count(),
         "devices": [str(d) for d in jax.devices()],
         "versions": versions(),
@@ -912,11 +942,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "total_s": time.perf_counter() - t_process,
     }
     write_text(out / JSON_NAME, json.dumps(jsonable(doc), indent=2) + "\n")
-    from .report import save_png
-
     save_png(figure(traces, args.kinds), out / PNG_NAME)
     print(f"wrote {JSON_NAME}, {PNG_NAME} to {out}")
-    return 0
 
 
 if __name__ == "__main__":
