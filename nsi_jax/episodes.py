@@ -19,7 +19,8 @@ import numpy as np
 
 from .config import from_dict, load_yaml, to_dict
 from .errors import ConfigError
-from .program_cache import program_jit, register_tree_class
+from .jit import program_jit
+from .program_cache import register_tree_class
 from .robot import Robot
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")

@@ -81,12 +81,11 @@ import numpy as np
 
 from .controller import PROJECTORS, ControllerConfig
 from .errors import ConfigError
+from .family_names import FAMILIES as FAMILIES
 from .gains import Gains
 
 if TYPE_CHECKING:
     from .robot import Robot
-
-FAMILIES: tuple[str, ...] = ("franka_ros2", "crisp", "cartesian_impedance_controller")
 
 # Every option a robot-side file can carry (the shared interface of issue 11), plus three
 # crisp-only ones that change its law: nullspace.max_tau, filter.output_torque and

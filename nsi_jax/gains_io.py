@@ -37,8 +37,6 @@ only replaced with ``overwrite=True``.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -47,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
+from .atomic import write_text
 from .errors import ConfigError
 from .gains import DAMPING_MODES, Gains
 from .robot import Robot
@@ -120,44 +119,6 @@ def gains_to_dict(gains: Gains, robot: Robot, meta: Mapping[str, Any] | None = N
     return out
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder.
-
-    Without ``overwrite`` the final step is ``os.link`` (fails if ``path`` appeared meanwhile),
-    so an existing file is never replaced, not even by a concurrent writer.
-    """
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if overwrite:
-            os.replace(tmp, path)
-            return
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
-            raise
-        except OSError:  # file system without hard links: best effort
-            if path.exists():
-                raise FileExistsError(path) from None
-            os.replace(tmp, path)
-            return
-        os.unlink(tmp)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_gains(
     path: str | Path,
     gains: Gains,
@@ -185,7 +146,7 @@ def save_gains(
     )
     text = header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
     try:
-        write_text_atomic(p, text, overwrite)
+        write_text(p, text, overwrite)
     except FileExistsError:
         raise ConfigError(
             f"{p}: file exists; choose another path or pass overwrite=True to replace it"

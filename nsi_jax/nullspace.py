@@ -83,6 +83,7 @@ import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
 from . import linalg as la
+from .errors import ConfigError
 
 __all__ = [
     "BASIS_KINDS",
@@ -149,15 +150,15 @@ BASIS_KINDS: tuple[str, ...] = (
 
 
 def _redundancy(J: jax.Array) -> tuple[int, int, int]:
-    """Static (m, n, r) of a Jacobian; ValueError unless J is 2-D with n ≥ m."""
+    """Static (m, n, r) of a Jacobian; ConfigError unless J is 2-D with n ≥ m."""
     if J.ndim != 2:
-        raise ValueError(
+        raise ConfigError(
             f"J must be one unbatched Jacobian of shape (m, n); got shape {J.shape}. "
             "Batch with jax.vmap."
         )
     m, n = J.shape
     if n < m:
-        raise ValueError(f"J of shape {J.shape} has fewer columns than rows: no redundancy.")
+        raise ConfigError(f"J of shape {J.shape} has fewer columns than rows: no redundancy.")
     return m, n, n - m
 
 
@@ -305,11 +306,11 @@ def basis_cofactor(J: jax.Array) -> jax.Array:
       Z of shape (1, n).
 
     Raises:
-      ValueError: if r = n − m ≠ 1 (static shapes).
+      ConfigError: if r = n − m ≠ 1 (static shapes).
     """
     _, n, r = _redundancy(J)
     if r != 1:
-        raise ValueError(
+        raise ConfigError(
             f"basis_cofactor needs exactly one redundant joint (J of shape (m, m+1)); got J of "
             f"shape {J.shape} (r = {r}). Use basis_partitioned_scaled or basis(J, 'auto')."
         )
@@ -325,16 +326,16 @@ def _split_columns(
     n: int, r: int, cols: tuple[int, ...] | None
 ) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """Static (main columns, redundant columns) with the redundant ones ``cols`` (default the
-    last r). ValueError on a bad selection."""
+    last r). ConfigError on a bad selection."""
     if cols is None:
         cols = tuple(range(n - r, n))
     try:
         cols = tuple(int(c) for c in cols)
     except TypeError as exc:
-        raise ValueError(f"cols must be a static tuple of ints, got {cols!r}") from exc
+        raise ConfigError(f"cols must be a static tuple of ints, got {cols!r}") from exc
     cols = tuple(c % n if -n <= c < n else c for c in cols)
     if len(cols) != r or len(set(cols)) != r or any(not 0 <= c < n for c in cols):
-        raise ValueError(
+        raise ConfigError(
             f"cols must be {r} distinct column indices in [0, {n}) (the redundant joints); "
             f"got {cols!r}"
         )
@@ -517,7 +518,7 @@ def basis_max_volume(J: jax.Array, fade_ratio: float = FADE_RATIO_MAX_VOLUME) ->
     if r == 0:
         return jnp.zeros((0, n), J.dtype)
     if not 0 < fade_ratio <= 1:
-        raise ValueError(
+        raise ConfigError(
             f"fade_ratio must be in (0, 1] (the chosen minor over the Hadamard bounds); "
             f"got {fade_ratio!r}"
         )
@@ -558,7 +559,7 @@ def basis_orthonormal(J: jax.Array, method: str = "qr") -> jax.Array:
     if method == "svd":
         _, _, Vh = jnp.linalg.svd(J, full_matrices=True)
         return Vh[m:]
-    raise ValueError(f"unknown orthonormal method {method!r}; choose 'qr' or 'svd'")
+    raise ConfigError(f"unknown orthonormal method {method!r}; choose 'qr' or 'svd'")
 
 
 def basis(J: jax.Array, kind: str = "auto") -> jax.Array:
@@ -590,7 +591,7 @@ def basis(J: jax.Array, kind: str = "auto") -> jax.Array:
         return basis_partitioned_scaled(J)
     if kind == "orthonormal":
         return basis_orthonormal(J)
-    raise ValueError(f"unknown basis kind {kind!r}; choose one of {BASIS_KINDS}")
+    raise ConfigError(f"unknown basis kind {kind!r}; choose one of {BASIS_KINDS}")
 
 
 # ---------------------------------------------------------------------------------------------

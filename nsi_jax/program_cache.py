@@ -34,7 +34,6 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import threading
 import time
 import warnings
@@ -48,6 +47,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .atomic import atomic_write, write_text
+from .jit import COMPILER_OPTIONS as COMPILER_OPTIONS
+from .jit import program_jit as program_jit
 
 MAGIC = b"NSIPROG2\n"  # 2: JSON header + serialized jax.export bytes (1 was a pickle)
 SUFFIX = ".nsiprog"
@@ -93,26 +96,6 @@ def _version(dist: str) -> str:
         return metadata.version(dist)
     except metadata.PackageNotFoundError:
         return "absent"
-
-
-# XLA options of every nsi_jax program; the jitted function (``program_jit``) and its
-# serialized copy (``_compile``) compile alike, so results do not depend on the cache folder.
-# XLA's while-loop-invariant code motion is off: it hoists loop-invariant work out of the time
-# scans, and once a per-episode invariant (the held pose, a push's parameters) meets MJX's
-# kinematics in the step, the hoisting leaves XLA fusing MJX's quaternion chains into many
-# consumers, each recomputing them (fused instructions per step 11.9k -> 20.4k). Measured on a
-# 2-core machine, 1024 episodes x 200 steps, 2 CPU devices: the closed loop 276k -> 397-404k
-# env-steps/s (raw ``mjx.step`` 493k, unchanged); the tuning gradient unchanged (0.491 vs
-# 0.497 s at 64 x 300, in one process). Results move by float32 rounding (XLA fuses
-# differently).
-COMPILER_OPTIONS: dict[str, str] = {"xla_disable_hlo_passes": "while-loop-invariant-code-motion"}
-
-
-def program_jit(fn: Callable) -> Callable:
-    """``jax.jit`` with :data:`COMPILER_OPTIONS`: how nsi_jax jits the programs it runs
-    (a :class:`CachedProgram` compiles its serialized copy with the same options and exports
-    ``fn`` itself, so no other jit argument would reach the copy: none is taken)."""
-    return jax.jit(fn, compiler_options=COMPILER_OPTIONS)
 
 
 def environment() -> dict[str, Any]:
@@ -447,7 +430,6 @@ class CachedProgram:
     # -- files -----------------------------------------------------------------------------
     def _write(self, path: Path, ingredients: Mapping[str, Any], entry: Mapping) -> None:
         body = entry["serialized"]
-        tmp = None
         try:
             header = json.dumps(
                 {
@@ -465,11 +447,8 @@ class CachedProgram:
                 default=str,
             ).encode()
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=SUFFIX)
-            with os.fdopen(fd, "wb") as f:
-                f.write(MAGIC + len(header).to_bytes(8, "little") + header + body)
-            os.replace(tmp, path)
-            tmp = None
+            data = MAGIC + len(header).to_bytes(8, "little") + header + body
+            atomic_write(path, lambda f: f.write(data), durable=False, private=True)
             _prune(path.parent)
         except (OSError, ValueError) as e:
             reason = e.strerror if isinstance(e, OSError) and e.strerror else e
@@ -479,9 +458,6 @@ class CachedProgram:
                 ProgramCacheWarning,
                 stacklevel=4,
             )
-        finally:
-            if tmp is not None:
-                Path(tmp).unlink(missing_ok=True)
 
 
 def _short(e: Exception, limit: int = 200) -> str:
@@ -699,20 +675,12 @@ def remember(directory: str | Path | None, hint_key: Mapping[str, Any]) -> None:
     if not used:
         return
     path = _hint_path(Path(directory), hint_key)
-    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            json.dump([p.name for p in used], f)
-        os.replace(tmp, path)
-        tmp = None
+        write_text(path, json.dumps([p.name for p in used]), durable=False, private=True)
         _prune(path.parent, keep=4 * MAX_ENTRIES, suffix=".json")
     except OSError:
         pass
-    finally:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
 
 
 def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Path]:

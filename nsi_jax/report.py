@@ -12,16 +12,16 @@ import csv
 import io
 import json
 import math
-import os
 import sys
-import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
+from .atomic import atomic_write as atomic_write
+from .atomic import write_text as write_text
 from .metrics import SUMMARY_ROWS, aggregate
 
 if TYPE_CHECKING:
@@ -87,35 +87,7 @@ def summary_table(agg: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# atomic files
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -> Path:
-    """Call ``write(binary file)`` on a temporary file next to ``path``, then ``os.replace``."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
-
-
-def write_text(path: Path, text: str) -> Path:
-    return atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+# plain JSON data (files are written by nsi_jax.atomic)
 
 
 def jsonable(x: Any) -> Any:

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import ConfigError
+
 __all__ = [
     "ROTATION_CONVENTIONS",
     "matrix_from_axis_angle",
@@ -170,6 +172,6 @@ def rotation_error(R: jax.Array, R_d: jax.Array, convention: str = "axis_angle")
         return rotation_error_axis_angle(R, R_d)
     if convention == "quaternion":
         return rotation_error_quaternion(R, R_d)
-    raise ValueError(
+    raise ConfigError(
         f"unknown rotation error convention {convention!r}; choose from {ROTATION_CONVENTIONS}"
     )

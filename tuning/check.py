@@ -36,6 +36,7 @@ from nsi_jax import engine
 from nsi_jax.controller import ControllerConfig
 from nsi_jax.episodes import EpisodeSpec, SensingSpec
 from nsi_jax.errors import ConfigError
+from nsi_jax.family_names import FAMILIES
 from nsi_jax.gains import Gains
 from nsi_jax.robot import Robot
 
@@ -43,7 +44,7 @@ from . import objective as obj
 from . import report
 from .risk import parse_risk
 
-FORMATS = ("canonical", "franka_ros2", "crisp", "cartesian_impedance_controller")
+FORMATS = ("canonical", *FAMILIES)
 PROVENANCE_PREFIX = "# nsi_jax_provenance: "
 """An exported robot-side file carries the canonical file's provenance on one comment line
 starting with this prefix, as JSON (YAML loaders ignore comments)."""

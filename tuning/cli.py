@@ -24,9 +24,7 @@ from pathlib import Path
 from nsi_jax import cli as base
 from nsi_jax import distributed
 from nsi_jax.cli import caches, options
-
-# nsi_jax.families.FAMILIES, spelled out so that argument checks run before jax is imported
-FAMILIES = ("franka_ros2", "crisp", "cartesian_impedance_controller")
+from nsi_jax.family_names import FAMILIES  # imports no jax: checks run before jax starts
 
 
 def add_tune(sub) -> None:
@@ -477,12 +475,10 @@ def _check(args: argparse.Namespace) -> int:
             chk.record_margins(src, robot, m)
             print(f"recorded the margins in {src.path} (meta.margins)")
     if args.json is not None:
-        from nsi_jax.gains_io import write_text_atomic
+        from nsi_jax.atomic import write_text
         from nsi_jax.report import jsonable
 
-        write_text_atomic(
-            Path(args.json).expanduser(), json.dumps(jsonable(doc), indent=2) + "\n", False
-        )
+        write_text(Path(args.json).expanduser(), json.dumps(jsonable(doc), indent=2) + "\n", False)
     caches.remember_programs(hint)
     print(f"checked in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from nsi_jax import nullspace as ns
+from nsi_jax.errors import ConfigError
 
 COFACTOR_METHODS: tuple[str, ...] = (
     "expansion",
@@ -108,12 +109,12 @@ def basis_cofactor(J: jax.Array, method: str = "expansion") -> jax.Array:
     :data:`COFACTOR_METHODS`); Z of shape (1, n).
 
     Raises:
-      ValueError: if J is not (m, m+1), or the method is unknown.
+      ConfigError: if J is not (m, m+1), or the method is unknown.
     """
     if method == "expansion":
         return ns.basis_cofactor(J)
     if method not in COFACTOR_METHODS:
-        raise ValueError(f"unknown cofactor method {method!r}; choose from {COFACTOR_METHODS}")
+        raise ConfigError(f"unknown cofactor method {method!r}; choose from {COFACTOR_METHODS}")
     m, n = J.shape[-2:]
     if n != m + 1:
         ns.basis_cofactor(J)  # raises its own error naming the shape

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from nsi_jax._timings import parse_line
+from nsi_jax.cache import CACHE_ENV
 
 TINY = {"episodes": 8, "duration_s": 0.05}
 TARGETS = {"tiny_cold_s": 30.0, "tiny_warm_s": 8.0, "whole_over_steady": 0.8}
@@ -83,7 +84,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def child_env(cache_root: Path) -> dict[str, str]:
     """This process's environment with every nsi_jax / jax cache pointed into ``cache_root``."""
     env = dict(os.environ)
-    env["NSI_JAX_CACHE_DIR"] = str(cache_root / "nsi_jax")
+    env[CACHE_ENV] = str(cache_root / "nsi_jax")
     env["XDG_CACHE_HOME"] = str(cache_root / "xdg")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return env
@@ -273,66 +274,11 @@ def format_table(s: dict[str, Any]) -> str:
         ("  warm / cold", f"{t['warm_over_cold']:.2f}", "", ""),
     ]
     if "large" in s:
-        g = s["large"]
-        big = f"{g['episodes']} x {g['duration_s']:g} s"
-        rows += [
-            (f"{big}, first run (fills the cache)", f"{g['fill_s']:.1f} s", "", ""),
-            (f"{big}, warm", f"{g['warm_s']:.1f} s", "", ""),
-            (
-                f"{big}, warm, whole process",
-                f"{g['whole_env_steps_per_s']:,.0f} env-steps/s",
-                "",
-                "",
-            ),
-            (
-                f"{big}, warm, in-process steady",
-                f"{_num(g['steady_env_steps_per_s'], ',.0f')} env-steps/s",
-                "",
-                "",
-            ),
-            (
-                "  whole process / in-process steady",
-                _num(g["whole_over_steady"], ".2f"),
-                ">= 0.8",
-                _ok(g["ok"]),
-            ),
-            (
-                "  not simulating: start-up, loading, writing, exit",
-                f"{_num(g['fixed_s'], '.2f')} s",
-                "",
-                "",
-            ),
-        ]
+        rows += _large_rows(s["large"])
     lines = _aligned(rows, ("<", ">", "<", "<"))
     cold_b, warm_b = t["breakdown_cold"], t["breakdown_warm"]
     if cold_b or warm_b:
-        labels = (
-            ("interpreter_and_exit", "interpreter start, CLI import, exit"),
-            ("import", "import jax, mujoco, nsi_jax"),
-            ("load_robot", "load_robot"),
-            ("simulate", "engine.simulate"),
-            ("trace", "  trace (Python -> jaxpr)"),
-            ("lower", "  lower (jaxpr -> StableHLO)"),
-            ("compile", "  XLA compile or cache load"),
-            ("run", "  the rest (running)"),
-            ("write", "write the 4 outputs"),
-            ("other", "other (spec, gains, cache set-up, table)"),
-        )
-        rows = [("tiny run, where the time goes [s]", "cold", "warm")]
-        for key, label in labels:
-            rows.append(
-                (
-                    label,
-                    _num(cold_b and cold_b[key], ".2f"),
-                    _num(warm_b and warm_b[key], ".2f"),
-                )
-            )
-        hits = [
-            f"{b['cache_hits']:.0f}/{b['cache_hits'] + b['cache_misses']:.0f}" if b else "-"
-            for b in (cold_b, warm_b)
-        ]
-        rows.append(("persistent-cache hits / lookups", *hits))
-        lines += ["", *_aligned(rows, ("<", ">", ">"))]
+        lines += ["", *_breakdown_lines(cold_b, warm_b)]
     missed = s.get("warm_runs_that_missed_the_cache") or []
     if missed:
         lines += [
@@ -350,6 +296,70 @@ def format_table(s: dict[str, Any]) -> str:
             f"{v.get('mujoco', '?')}, devices {devices}, {os.cpu_count()} CPUs",
         ]
     return "\n".join(lines)
+
+
+def _large_rows(g: dict[str, Any]) -> list[tuple[str, ...]]:
+    """The rows of the large warm run: whole process against in-process steady."""
+    big = f"{g['episodes']} x {g['duration_s']:g} s"
+    return [
+        (f"{big}, first run (fills the cache)", f"{g['fill_s']:.1f} s", "", ""),
+        (f"{big}, warm", f"{g['warm_s']:.1f} s", "", ""),
+        (
+            f"{big}, warm, whole process",
+            f"{g['whole_env_steps_per_s']:,.0f} env-steps/s",
+            "",
+            "",
+        ),
+        (
+            f"{big}, warm, in-process steady",
+            f"{_num(g['steady_env_steps_per_s'], ',.0f')} env-steps/s",
+            "",
+            "",
+        ),
+        (
+            "  whole process / in-process steady",
+            _num(g["whole_over_steady"], ".2f"),
+            ">= 0.8",
+            _ok(g["ok"]),
+        ),
+        (
+            "  not simulating: start-up, loading, writing, exit",
+            f"{_num(g['fixed_s'], '.2f')} s",
+            "",
+            "",
+        ),
+    ]
+
+
+def _breakdown_lines(cold_b, warm_b) -> list[str]:
+    """Where the tiny run's time goes, cold and warm (``simulate --timings``)."""
+    labels = (
+        ("interpreter_and_exit", "interpreter start, CLI import, exit"),
+        ("import", "import jax, mujoco, nsi_jax"),
+        ("load_robot", "load_robot"),
+        ("simulate", "engine.simulate"),
+        ("trace", "  trace (Python -> jaxpr)"),
+        ("lower", "  lower (jaxpr -> StableHLO)"),
+        ("compile", "  XLA compile or cache load"),
+        ("run", "  the rest (running)"),
+        ("write", "write the 4 outputs"),
+        ("other", "other (spec, gains, cache set-up, table)"),
+    )
+    rows = [("tiny run, where the time goes [s]", "cold", "warm")]
+    for key, label in labels:
+        rows.append(
+            (
+                label,
+                _num(cold_b and cold_b[key], ".2f"),
+                _num(warm_b and warm_b[key], ".2f"),
+            )
+        )
+    hits = [
+        f"{b['cache_hits']:.0f}/{b['cache_hits'] + b['cache_misses']:.0f}" if b else "-"
+        for b in (cold_b, warm_b)
+    ]
+    rows.append(("persistent-cache hits / lookups", *hits))
+    return _aligned(rows, ("<", ">", ">"))
 
 
 def _aligned(rows: list[tuple[str, ...]], align: tuple[str, ...]) -> list[str]:

@@ -17,10 +17,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from nsi_jax.errors import ConfigError
+from nsi_jax.family_names import FAMILIES
 
 from . import options
 
-ROBOT_FORMATS = ("franka_ros2", "crisp", "cartesian_impedance_controller")
+ROBOT_FORMATS = FAMILIES
 
 PROVENANCE_KEY = "nsi_jax_provenance: "
 """Header line (after '# ') holding the canonical file's ``meta`` as JSON (tuning.check reads

@@ -333,7 +333,7 @@ def write(
         (without ``clip``), any change with ``strict``, an existing ``path`` without
         ``force``, an unwritable destination. Nothing is left behind on error.
     """
-    from ..gains_io import write_text_atomic
+    from ..atomic import write_text
 
     mod = format_module(rsg.family)
     mod.check_robot(robot)
@@ -369,7 +369,7 @@ def write(
     doc = {rsg.controller_name: {"ros__parameters": nest(params)}}
     text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=False, width=100)
     try:
-        write_text_atomic(p, text, overwrite=force)
+        write_text(p, text, overwrite=force)
     except FileExistsError:
         raise ConfigError(
             f"-o: '{p}' exists; choose another path or pass --force to replace it"

@@ -21,8 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-
-FAMILIES = ("franka_ros2", "crisp", "cartesian_impedance_controller")
+from ..family_names import FAMILIES as FAMILIES
 
 # Relative changes below this are float32 rounding of the written numbers, not a change.
 REL_TOL = 1e-6
