@@ -24,9 +24,10 @@ this one was doing (:func:`doing`, recorded by the engine per chunk and the tune
 with exit status 2. Barriers wait at most a time that scales with the work between them
 (:func:`barrier_timeout_s`), not half an hour.
 
-Command line (``nsi-jax simulate|tune``, :func:`add_cli_args`): ``--coordinator HOST:PORT
---num-processes N --process-id I`` on every process, or ``--coordinator auto`` to let
-``jax.distributed.initialize`` detect a cluster (Slurm, Open MPI, Kubernetes, Cloud TPU).
+Command line (``nsi-jax simulate|tune``, :func:`nsi_jax.cli.options.add_distributed_args`):
+``--coordinator HOST:PORT --num-processes N --process-id I`` on every process, or
+``--coordinator auto`` to let ``jax.distributed.initialize`` detect a cluster (Slurm, Open MPI,
+Kubernetes, Cloud TPU).
 """
 
 from __future__ import annotations
@@ -102,28 +103,6 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 # -- command line --------------------------------------------------------------------------
-
-
-def add_cli_args(parser: argparse.ArgumentParser) -> None:
-    """``--coordinator``, ``--num-processes``, ``--process-id``, ``--distributed-timeout``."""
-    g = parser.add_argument_group(
-        "several processes (jax.distributed; run the same command on every process)"
-    )
-    g.add_argument(
-        "--coordinator",
-        default=None,
-        help="HOST:PORT of process 0 (it listens there), or 'auto' to let JAX detect the "
-        "cluster (Slurm, Open MPI, ...); default: $JAX_COORDINATOR_ADDRESS with the two "
-        "options below, else one process",
-    )
-    g.add_argument("--num-processes", type=int, default=None, help="number of processes N")
-    g.add_argument("--process-id", type=int, default=None, help="this process, 0 .. N-1")
-    g.add_argument(
-        "--distributed-timeout",
-        type=float,
-        default=DEFAULT_TIMEOUT_S,
-        help=f"seconds to wait for every process to join ({DEFAULT_TIMEOUT_S:g})",
-    )
 
 
 def spec_from_args(args: argparse.Namespace) -> ProcessSpec | None:

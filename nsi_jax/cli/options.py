@@ -108,11 +108,29 @@ def robot_from_args(args: argparse.Namespace):
     return load_robot_cached(args.robot, **robot_options(args))
 
 
-def add_distributed_args(parser) -> None:
-    """--coordinator, --num-processes, --process-id, --distributed-timeout (imports no jax)."""
-    from nsi_jax.distributed import add_cli_args
+def add_distributed_args(parser: argparse.ArgumentParser) -> None:
+    """``--coordinator``, ``--num-processes``, ``--process-id``, ``--distributed-timeout``
+    (:func:`nsi_jax.distributed.spec_from_args` reads them; imports no jax)."""
+    from nsi_jax.distributed import DEFAULT_TIMEOUT_S
 
-    add_cli_args(parser)
+    g = parser.add_argument_group(
+        "several processes (jax.distributed; run the same command on every process)"
+    )
+    g.add_argument(
+        "--coordinator",
+        default=None,
+        help="HOST:PORT of process 0 (it listens there), or 'auto' to let JAX detect the "
+        "cluster (Slurm, Open MPI, ...); default: $JAX_COORDINATOR_ADDRESS with the two "
+        "options below, else one process",
+    )
+    g.add_argument("--num-processes", type=int, default=None, help="number of processes N")
+    g.add_argument("--process-id", type=int, default=None, help="this process, 0 .. N-1")
+    g.add_argument(
+        "--distributed-timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT_S,
+        help=f"seconds to wait for every process to join ({DEFAULT_TIMEOUT_S:g})",
+    )
 
 
 def add_ros_name_args(s) -> None:
