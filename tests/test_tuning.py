@@ -523,6 +523,38 @@ def test_tune_interrupted_outside_the_steps_says_how_to_resume(tmp_path, monkeyp
     assert (out / "gains.yaml").read_bytes() == (ref / "gains.yaml").read_bytes()
 
 
+def test_tune_into_writes_what_the_command_writes(tmp_path, monkeypatch):
+    """``tuning.run.tune_into`` (what a notebook calls) given the job of a command line writes
+    the command's gains.yaml, byte for byte: the command is those steps plus its checks and
+    messages. (In process; the same robot object, so the second run loads the first one's
+    programs.)"""
+    from nsi_jax.cli import options
+    from tuning import cli, run
+    from tuning.objective import ObjectiveSpec
+    from tuning.tuner import TuneSettings
+
+    monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
+    spec_file = _spec_file(tmp_path)
+    assert cli.main([*TUNE, "--spec", spec_file, "--out", str(tmp_path / "cli")]) == 0
+    robot = options.load_robot_cached("panda")
+    job = run.TuneJob(
+        robot=robot,
+        spec=EpisodeSpec.from_yaml(spec_file),
+        objective=ObjectiveSpec(),
+        param=Parameterization.for_robot(robot, kind="diagonal"),
+        settings=TuneSettings(steps=6, batch=B, heldout=4, eval_every=2, learning_rate=0.3),
+        start=nsi_jax.Gains.default(robot),
+    )
+    held = run.tune_into(tmp_path / "py", job, progress=False)
+    written = sorted(p.name for p in (tmp_path / "py").iterdir())
+    assert written == sorted([*run.OUTPUTS, CHECKPOINT])
+    got = (tmp_path / "py" / "gains.yaml").read_bytes()
+    assert got == (tmp_path / "cli" / "gains.yaml").read_bytes()
+    assert held.loss_after <= held.loss_before
+    with pytest.raises(nsi_jax.ConfigError, match="not empty"):  # never over a user's files
+        run.tune_into(tmp_path / "py", job, progress=False)
+
+
 @pytest.mark.parametrize(
     "extra, field",
     [

@@ -240,13 +240,13 @@ def tune_into(
 
     t_process = time.perf_counter()
     out = Path(out_dir).expanduser()
+    if not resume:  # before anything slow
+        check_out_dir(out, overwrite)
     tuner = make_tuner(job)
     theta0 = job.param.init_theta(job.start)
     state = tuner.initial_state(theta0)
     if resume:
         state = resume_state(tuner, state, out / CHECKPOINT)
-    else:
-        check_out_dir(out, overwrite)
     state, timings = run_steps(tuner, state, out / CHECKPOINT, progress=progress)
     held = evaluate(tuner, theta0, state)
     write_outputs(out, job, tuner, state, held, timings, t_process)
