@@ -219,13 +219,15 @@ def preload_plotting() -> None:
         try:
             import matplotlib.backends.backend_agg
             import matplotlib.figure  # noqa: F401
-        except Exception:  # the real import, in _figure, reports it
+        except Exception:  # the real import, in blank_figure, reports it
             pass
 
     threading.Thread(target=load, name="nsi_jax-preload-matplotlib", daemon=True).start()
 
 
-def _figure(height: float):
+def blank_figure(height: float):
+    """An empty matplotlib figure, 8 in wide and ``height`` in high, drawn without a GUI
+    backend (what every figure of the reports starts from)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -234,7 +236,8 @@ def _figure(height: float):
     return fig
 
 
-def _save_png(fig, path: Path) -> Path:
+def save_png(fig, path: Path) -> Path:
+    """Write ``fig`` as a PNG file at ``path`` (atomically); returns ``path``."""
     return atomic_write(path, lambda f: fig.savefig(f, format="png"))
 
 
@@ -246,7 +249,7 @@ def envelope_figure(result: SimResult):
     used = env[ok] if ok.any() else env
     t = (np.arange(env.shape[1]) + 0.5) * result.envelope_dt_s
     t_end = result.spec.timing.steps * result.spec.timing.control_dt_s
-    fig = _figure(6.0)
+    fig = blank_figure(6.0)
     axes = fig.subplots(2, 1, sharex=True)
     push = result.spec.pushes
     for ax, col, scale, unit, name in (
@@ -282,7 +285,7 @@ def by_body_figure(result: SimResult, robot: Robot):
     peak = np.asarray(result.metrics.peak_pos_m, np.float64) * 1e3
     ok = ~np.asarray(result.metrics.diverged, bool)
     push_body = np.asarray(result.episodes.push_body)
-    fig = _figure(4.5)
+    fig = blank_figure(4.5)
     ax = fig.subplots()
     if push_body.ndim == 2 and push_body.shape[1] > 0:
         names = list(result.push_body_names)
@@ -338,7 +341,7 @@ def write_outputs(
             out / "metrics.json", json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n"
         ),
         "episodes.csv": write_text(out / "episodes.csv", episodes_csv(result, robot)),
-        "envelope.png": _save_png(envelope_figure(result), out / "envelope.png"),
-        "by_body.png": _save_png(by_body_figure(result, robot), out / "by_body.png"),
+        "envelope.png": save_png(envelope_figure(result), out / "envelope.png"),
+        "by_body.png": save_png(by_body_figure(result, robot), out / "by_body.png"),
     }
     return paths

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from nsi_jax import metrics as metrics_lib
-from nsi_jax.report import _figure, _save_png
+from nsi_jax.report import blank_figure
+from nsi_jax.report import save_png as save_png
 
 # (key in the summary, label, unit)
 SUMMARY_ROWS = (
@@ -67,7 +67,7 @@ def table(before: Mapping[str, Any], after: Mapping[str, Any]) -> str:
 
 def loss_figure(history: Sequence[Mapping[str, Any]]):
     """Minibatch and held-out loss against step and against wall time."""
-    fig = _figure(3.6)
+    fig = blank_figure(3.6)
     ax_step, ax_wall = fig.subplots(1, 2, sharey=True)
     mb = [h for h in history if h.get("loss") is not None]
     ho = [h for h in history if h.get("heldout_loss") is not None]
@@ -94,7 +94,7 @@ def loss_figure(history: Sequence[Mapping[str, Any]]):
 def before_after_figure(before, after, labels: tuple[str, str] = ("before", "after")):
     """Position and rotation error envelopes (median and max over episodes) of two
     :class:`nsi_jax.engine.SimResult` on the same held-out episodes."""
-    fig = _figure(5.5)
+    fig = blank_figure(5.5)
     axes = fig.subplots(2, 1, sharex=True)
     for res, label, color in ((before, labels[0], "tab:gray"), (after, labels[1], "tab:blue")):
         env = np.asarray(res.envelope, np.float64)
@@ -115,7 +115,3 @@ def before_after_figure(before, after, labels: tuple[str, str] = ("before", "aft
     axes[0].legend(fontsize=8, ncol=2)
     fig.suptitle(f"held-out episodes ({env.shape[0]}): error envelopes, same pushes", fontsize=10)
     return fig
-
-
-def save_png(fig, path: Path) -> Path:
-    return _save_png(fig, path)

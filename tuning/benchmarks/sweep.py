@@ -43,9 +43,9 @@ def sweep(robot, scales, episodes: int, seed: int):
 
 
 def figure(rows):
-    from nsi_jax.report import _figure
+    from nsi_jax.report import blank_figure
 
-    fig = _figure(3.8)
+    fig = blank_figure(3.8)
     ax = fig.subplots(1, 1)
     s = [r[0] for r in rows]
     ax.plot(s, [r[1] for r in rows], "o-", lw=2, color="black", label="loss")
@@ -83,11 +83,11 @@ def main(argv=None) -> int:
     inside = best[0] not in (DEFAULT_SCALES[0], DEFAULT_SCALES[-1])
     print(f"minimum at s = {best[0]:g} ({'interior' if inside else 'AT THE EDGE'})")
     if a.out:
-        from nsi_jax.report import _save_png
+        from nsi_jax.report import save_png
 
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        _save_png(figure(rows), out / "sweep.png")
+        save_png(figure(rows), out / "sweep.png")
         print(f"wrote {out / 'sweep.png'}")
     return 0
 

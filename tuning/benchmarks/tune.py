@@ -751,9 +751,9 @@ def run_fd(ctx: Context, trace: Trace) -> Trace:
 
 
 def figure(traces: Sequence[Trace], kinds: Sequence[str]):
-    from nsi_jax.report import _figure
+    from nsi_jax.report import blank_figure
 
-    fig = _figure(3.4 * len(kinds))
+    fig = blank_figure(3.4 * len(kinds))
     axes = fig.subplots(len(kinds), 2, squeeze=False)
     colors = {"gradient": "C0", "cma": "C1", "random": "C2", "fd": "C3"}
     for row, kind in enumerate(kinds):
