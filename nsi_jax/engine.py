@@ -28,7 +28,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import cache, distributed, metrics, nullspace, physics, rotations
 from . import linalg as la
 from ._mjx import mjx
-from .controller import ControllerConfig, ControllerState, joint_velocity_for_feedforward, law
+from .controller import (
+    ControllerConfig,
+    ControllerState,
+    joint_velocity_for_feedforward,
+    law,
+    max_torque_step,
+)
 from .dynamics import coriolis_times, gravity_torque, terms
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .errors import ConfigError
@@ -276,6 +282,8 @@ def episode_fn(
         friction_on = spec.randomization.friction_on
         payload_on = spec.randomization.payload_on
 
+        max_step = max_torque_step(cfg, dt)
+
         def control_step(carry, step):
             state, cs, buf, tau_prev, acc, bad, bad_step = carry
             valid = (step < T) & ~bad
@@ -345,6 +353,8 @@ def episode_fn(
                 window_end,
                 tau_commanded=tm.g + cs_new.tau_cmd if cfg.gravity_compensation else cs_new.tau_cmd,
                 torque_limits=limits,
+                dtau_requested=cs_new.dtau_requested,
+                max_torque_step=max_step,
             )
             bad_step = jnp.where(now_bad & (bad_step < 0), step, bad_step)
             keep = bad | now_bad | (step >= T)
@@ -532,10 +542,10 @@ def simulate(
     mesh, sharding, chunk = layout.mesh, layout.sharding, layout.padded
     if program_dir == "auto":
         program_dir = cache.program_dir()
-    # several processes: the serialized-program cache is bypassed (traced here; JAX's
-    # persistent XLA cache still serves), see nsi_jax.distributed
+    # several processes: each loads (or traces) and compiles the programs at its own pace,
+    # then they run together (nsi_jax.distributed.run_together)
     multi = jax.process_count() > 1
-    program_dir = None if program_dir is None or multi else Path(program_dir)
+    program_dir = None if program_dir is None else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)
     sample_chunk = sample_program(robot, spec, program_dir)
     # replicated: gains from a file and the tuner's replicated θ run the same program
@@ -550,7 +560,7 @@ def simulate(
             eps = distributed.shard_from_local(
                 lambda a, b, s=start: sample_chunk(key, jnp.arange(s + a, s + b)), chunk, sharding
             )
-            out = distributed.run_together(fn.fn, gains, eps)
+            out = distributed.run_together(fn, gains, eps)
             out, eps_host = distributed.gather((out, eps), mesh)
             outs.append(jax.tree.map(lambda x, c=count: x[:c], out))
             eps_all.append(jax.tree.map(lambda x, c=count: x[:c], eps_host))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -19,7 +20,7 @@ from . import bench, export, import_, info, options, robot, simulate
 from .output import error_line, one_line
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # hashed by identity: build_parser's cache key
 class Extension:
     """What a package adds to the command line (the one way to add to it).
 
@@ -42,8 +43,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"nsi-jax: error: {one_line(message)} (see '{self.prog} --help')\n")
 
 
-def build_parser(extensions: Sequence[Extension] = ()) -> argparse.ArgumentParser:
-    """The parser of nsi_jax's commands and those of ``extensions``."""
+@functools.lru_cache(maxsize=4)
+def build_parser(extensions: tuple[Extension, ...] = ()) -> argparse.ArgumentParser:
+    """The parser of nsi_jax's commands and those of ``extensions``. Built once per
+    ``extensions`` (30 ms: in-process callers such as notebooks and tests run many commands);
+    parsing leaves it unchanged."""
     p = _Parser(prog="nsi-jax", description="Null-space Cartesian impedance control in JAX + MJX.")
     sub = p.add_subparsers(dest="command", required=True)
     for ext in extensions:
@@ -72,7 +76,7 @@ def main(argv: Sequence[str] | None = None, extensions: Sequence[Extension] = ()
     from nsi_jax import distributed
     from nsi_jax.errors import NsiJaxError
 
-    args = build_parser(extensions).parse_args(argv)
+    args = build_parser(tuple(extensions)).parse_args(argv)
     options.CLI_OPTIONS = options.robot_options(args)
     # several processes run the command again as a supervised child: only a real command line
     distributed.SUPERVISE["command_line"] = argv is None

@@ -91,7 +91,7 @@ def _run(args: argparse.Namespace, phases: Phases) -> int:
 
         # before anything compiles, so every compile of this run can use (and fill) the cache
         cache = caches.setup_compilation_cache(not args.no_cache)
-        # several processes bypass the program cache (nsi_jax.distributed)
+        # the start-up hints prefetch for one process (several load at their first call)
         hint = caches.warm_start("simulate", args) if dist is None else None
         from nsi_jax import distributed, engine, report
         from nsi_jax.episodes import EpisodeSpec
