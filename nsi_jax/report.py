@@ -12,16 +12,16 @@ import csv
 import io
 import json
 import math
-import os
 import sys
-import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
+from .atomic import atomic_write as atomic_write
+from .atomic import write_text as write_text
 from .metrics import SUMMARY_ROWS, aggregate
 
 if TYPE_CHECKING:
@@ -87,47 +87,19 @@ def summary_table(agg: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# atomic files
+# plain JSON data (files are written by nsi_jax.atomic)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], None]) -> Path:
-    """Call ``write(binary file)`` on a temporary file next to ``path``, then ``os.replace``."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
-
-
-def _write_text(path: Path, text: str) -> Path:
-    return atomic_write(path, lambda f: f.write(text.encode("utf-8")))
-
-
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
     """Plain JSON data: numpy scalars/arrays to Python, non-finite floats to null."""
     if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, np.generic):
-        return _jsonable(x.item())
+        return jsonable(x.item())
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, Path):
@@ -247,13 +219,15 @@ def preload_plotting() -> None:
         try:
             import matplotlib.backends.backend_agg
             import matplotlib.figure  # noqa: F401
-        except Exception:  # the real import, in _figure, reports it
+        except Exception:  # the real import, in blank_figure, reports it
             pass
 
     threading.Thread(target=load, name="nsi_jax-preload-matplotlib", daemon=True).start()
 
 
-def _figure(height: float):
+def blank_figure(height: float):
+    """An empty matplotlib figure, 8 in wide and ``height`` in high, drawn without a GUI
+    backend (what every figure of the reports starts from)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -262,7 +236,8 @@ def _figure(height: float):
     return fig
 
 
-def _save_png(fig, path: Path) -> Path:
+def save_png(fig, path: Path) -> Path:
+    """Write ``fig`` as a PNG file at ``path`` (atomically); returns ``path``."""
     return atomic_write(path, lambda f: fig.savefig(f, format="png"))
 
 
@@ -274,7 +249,7 @@ def envelope_figure(result: SimResult):
     used = env[ok] if ok.any() else env
     t = (np.arange(env.shape[1]) + 0.5) * result.envelope_dt_s
     t_end = result.spec.timing.steps * result.spec.timing.control_dt_s
-    fig = _figure(6.0)
+    fig = blank_figure(6.0)
     axes = fig.subplots(2, 1, sharex=True)
     push = result.spec.pushes
     for ax, col, scale, unit, name in (
@@ -310,7 +285,7 @@ def by_body_figure(result: SimResult, robot: Robot):
     peak = np.asarray(result.metrics.peak_pos_m, np.float64) * 1e3
     ok = ~np.asarray(result.metrics.diverged, bool)
     push_body = np.asarray(result.episodes.push_body)
-    fig = _figure(4.5)
+    fig = blank_figure(4.5)
     ax = fig.subplots()
     if push_body.ndim == 2 and push_body.shape[1] > 0:
         names = list(result.push_body_names)
@@ -362,11 +337,11 @@ def write_outputs(
     full_meta.setdefault("units", {k: u for k, _, u in SUMMARY_ROWS})
     doc = {"aggregate": agg, "meta": full_meta}
     paths = {
-        "metrics.json": _write_text(
-            out / "metrics.json", json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n"
+        "metrics.json": write_text(
+            out / "metrics.json", json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n"
         ),
-        "episodes.csv": _write_text(out / "episodes.csv", episodes_csv(result, robot)),
-        "envelope.png": _save_png(envelope_figure(result), out / "envelope.png"),
-        "by_body.png": _save_png(by_body_figure(result, robot), out / "by_body.png"),
+        "episodes.csv": write_text(out / "episodes.csv", episodes_csv(result, robot)),
+        "envelope.png": save_png(envelope_figure(result), out / "envelope.png"),
+        "by_body.png": save_png(by_body_figure(result, robot), out / "by_body.png"),
     }
     return paths

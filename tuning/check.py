@@ -36,6 +36,7 @@ from nsi_jax import engine
 from nsi_jax.controller import ControllerConfig
 from nsi_jax.episodes import EpisodeSpec, SensingSpec
 from nsi_jax.errors import ConfigError
+from nsi_jax.family_names import FAMILIES
 from nsi_jax.gains import Gains
 from nsi_jax.robot import Robot
 
@@ -43,7 +44,7 @@ from . import objective as obj
 from . import report
 from .risk import parse_risk
 
-FORMATS = ("canonical", "franka_ros2", "crisp", "cartesian_impedance_controller")
+FORMATS = ("canonical", *FAMILIES)
 PROVENANCE_PREFIX = "# nsi_jax_provenance: "
 """An exported robot-side file carries the canonical file's provenance on one comment line
 starting with this prefix, as JSON (YAML loaders ignore comments)."""
@@ -435,12 +436,12 @@ def record_margins(src: CheckSource, robot: Robot, m: Mapping[str, Any]) -> None
     """Rewrite the canonical file of ``src`` with ``meta.margins = m`` (atomic: the file is
     either the old one or the new one; gains and the rest of ``meta`` unchanged)."""
     from nsi_jax.gains_io import save_gains
-    from nsi_jax.report import _jsonable
+    from nsi_jax.report import jsonable
 
     if src.fmt != "canonical":
         raise ConfigError("--record: only a canonical gains file can hold the margins")
     meta = dict(src.provenance)
-    meta["margins"] = json.loads(json.dumps(_jsonable(dict(m))))
+    meta["margins"] = json.loads(json.dumps(jsonable(dict(m))))
     save_gains(src.path, src.gains, robot, overwrite=True, meta=meta)
 
 
