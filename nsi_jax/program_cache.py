@@ -340,8 +340,13 @@ class CachedProgram:
             self.last_source = "traced"
             if not _is_multiprocess():
                 return lambda call_args: self.fn(*call_args)
-            compiled = self.fn.lower(*args).compile()
-            return lambda call_args: compiled(*call_args)
+            leaves, treedef = jax.tree.flatten(args)
+            sig = str((treedef, [(x.shape, str(x.dtype), str(x.sharding)) for x in leaves]))
+            run = self._compiled.get(sig)
+            if run is None:  # compiled once per argument layout, not once per call
+                compiled = self.fn.lower(*args).compile()
+                run = self._compiled[sig] = lambda call_args: compiled(*call_args)
+            return run
         ingredients = self.ingredients(args)
         digest = self.digest(ingredients)
         run = self._compiled.get(digest)
