@@ -49,6 +49,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .atomic import atomic_write, write_text
+from .distributed import is_multiprocess
 from .jit import COMPILER_OPTIONS as COMPILER_OPTIONS
 from .jit import program_jit as program_jit
 
@@ -338,7 +339,7 @@ class CachedProgram:
         (:func:`nsi_jax.distributed.run_together`). Without a folder: ``fn`` compiled here."""
         if self.directory is None:
             self.last_source = "traced"
-            if not _is_multiprocess():
+            if not is_multiprocess():
                 return lambda call_args: self.fn(*call_args)
             leaves, treedef = jax.tree.flatten(args)
             sig = str((treedef, [(x.shape, str(x.dtype), str(x.sharding)) for x in leaves]))
@@ -371,7 +372,7 @@ class CachedProgram:
         # one process: each input moved to where the program takes it, committed or not (one
         # compiled executable; with several devices a replicated input, e.g. gains a jitted
         # function committed to device 0, is copied to every device; one in place is not)
-        placed = None if jax.process_count() > 1 else list(compiled.input_shardings[0])
+        placed = None if is_multiprocess() else list(compiled.input_shardings[0])
 
         def run(call_args):
             leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
@@ -584,10 +585,6 @@ def _placement(avals) -> dict[str, Any] | None:
     }
 
 
-def _is_multiprocess() -> bool:
-    return jax.process_count() > 1
-
-
 def _compile(entry: Mapping[str, Any], avals=None):
     """The entry's StableHLO compiled (through JAX's persistent cache) for inputs ``avals``
     (default: the exported program's own, placed as the inputs it was exported for, over this
@@ -598,7 +595,7 @@ def _compile(entry: Mapping[str, Any], avals=None):
         placed = entry.get("placement")
         if placed is not None:
             sizes = tuple(placed["axis_sizes"])
-            if jax.process_count() > 1 or int(np.prod(sizes)) != jax.device_count():
+            if is_multiprocess() or int(np.prod(sizes)) != jax.device_count():
                 raise ValueError(f"placed over {sizes} devices; this process has others")
             mesh = Mesh(np.asarray(jax.devices()).reshape(sizes), tuple(placed["axis_names"]))
             shardings = [
