@@ -25,7 +25,8 @@ import nsi_jax
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = Path(__file__).resolve().parent / "assets"
 
-# The suite's XLA executables go where nsi_jax.cache puts them for NSI_JAX_CACHE_DIR=CACHE_ROOT
+# The suite's XLA executables go where nsi_jax.runtime.cache puts them for
+# NSI_JAX_CACHE_DIR=CACHE_ROOT
 # (the subprocess tests and the notebook kernels): a program compiled in this process is then
 # loaded, not compiled again, by every command-line test and notebook that runs it.
 CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
@@ -141,7 +142,7 @@ def short_tuning_settings():
 def program_caches():
     """Serialized programs in CACHE_ROOT/programs as well (shared with subprocess tests); the
     XLA executables stay in CACHE_ROOT/xla, where the whole suite keeps them."""
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     cache.enable(CACHE_ROOT)
     yield CACHE_ROOT
@@ -150,7 +151,7 @@ def program_caches():
 
 def suite_xla_cache() -> None:
     """Back to the suite's setting: XLA executables in CACHE_ROOT/xla, no serialized programs."""
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     cache.enable(CACHE_ROOT, programs=False)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

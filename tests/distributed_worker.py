@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import nsi_jax
-from nsi_jax import distributed
+from nsi_jax.runtime import distributed
 
 N_EPISODES = 4  # simulate: 4 episodes in one chunk; the gradient: a minibatch of 4
 SEED = 0
@@ -51,7 +51,8 @@ def main(argv: list[str]) -> int:
     import jax
     import numpy as np
 
-    from nsi_jax import cache, engine
+    from nsi_jax.runtime import cache
+    from nsi_jax.simulation import engine
     from tuning import objective as ob
     from tuning.params import Parameterization
     from tuning.tuner import Tuner, TuneSettings

@@ -19,8 +19,8 @@ import pytest
 from conftest import CACHE_ROOT, short_tuning_settings, short_tuning_spec
 
 import nsi_jax
-from nsi_jax import cache
-from nsi_jax.gains_io import save_gains
+from nsi_jax.files.gains_io import save_gains
+from nsi_jax.runtime import cache
 from tuning import check as chk
 from tuning import objective as ob
 from tuning import report
@@ -127,7 +127,7 @@ def test_margins_are_the_last_passing_values(panda, recorded_file):
     assert 0 <= m["extra_delay_steps"] <= 12 and 0.0 <= m["payload_kg"] <= 4.0
     # re-evaluate around the margins with the same compiled program
     spec = chk.stress_spec(ho.spec, settings)
-    from nsi_jax import engine
+    from nsi_jax.simulation import engine
 
     program = engine.batch_program(panda, spec, src.config, 10, cache.program_dir())
     base = engine.sample_program(panda, ho.spec, cache.program_dir())(
@@ -187,7 +187,7 @@ def test_check_record_stores_the_margins(panda, recorded_file, tmp_path, capsys,
     stay as they were. Same search settings as the margins test (same compiled program)."""
     import yaml
 
-    from nsi_jax.gains_io import load_gains
+    from nsi_jax.files.gains_io import load_gains
 
     monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
     path = tmp_path / "gains.yaml"
@@ -224,7 +224,7 @@ def test_check_of_an_exported_franka_file_reproduces_the_family_figures(
     them (Tuner.evaluate of a franka_ros2 problem; the gradient part of a tune is tested in
     test_tuning), the export holds the gains exactly, and check — running franka_ros2's law
     from the exported file alone — reproduces the recorded figures on the same episodes."""
-    from nsi_jax import families
+    from nsi_jax.files import families
 
     monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))  # check reuses the programs
     family = "franka_ros2"
@@ -275,7 +275,7 @@ def test_a_lossy_export_prints_what_the_conversion_costs(
     4 significant digits). --no-simulate skips it; an export that holds the gains exactly (the
     same family) does not simulate."""
     monkeypatch.setenv("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
-    from nsi_jax.gains_io import read_yaml
+    from nsi_jax.files.gains_io import read_yaml
 
     src = recorded_file
     out = tmp_path / "franka.yaml"

@@ -22,11 +22,12 @@ import yaml
 from conftest import ROOT
 
 import nsi_jax
-from nsi_jax import _timings, cache, cli
+from nsi_jax import cli
 from nsi_jax.benchmarks import numpy_law
 from nsi_jax.cli import bench, caches, options
-from nsi_jax.episodes import default_push_bodies
-from nsi_jax.gains_io import gains_to_dict, load_gains, save_gains
+from nsi_jax.files.gains_io import gains_to_dict, load_gains, save_gains
+from nsi_jax.runtime import _timings, cache
+from nsi_jax.simulation.episodes import default_push_bodies
 
 EPISODES = 3
 SIM = ["simulate", "--episodes", str(EPISODES), "--duration", "0.05", "--chunk-size", "2"]

@@ -30,7 +30,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nsi_jax.gains_io import gains_to_dict
+from nsi_jax.files.gains_io import gains_to_dict
 from tuning import cli
 
 BOGUS_KEY = "bogus_key"
@@ -46,11 +46,11 @@ def _trap(*_a, **_k):
 
 @pytest.fixture
 def trapped(monkeypatch):
-    import nsi_jax.engine
+    import nsi_jax.simulation.engine
     import tuning.check
     import tuning.objective
 
-    monkeypatch.setattr(nsi_jax.engine, "simulate", _trap)
+    monkeypatch.setattr(nsi_jax.simulation.engine, "simulate", _trap)
     monkeypatch.setattr(tuning.objective, "make_problem", _trap)
     monkeypatch.setattr(tuning.check, "evaluate", _trap)
 

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import nsi_jax
-from nsi_jax import nullspace, sim
-from nsi_jax.target import Target
+from nsi_jax.law import nullspace
+from nsi_jax.plant.target import Target
+from nsi_jax.simulation import sim
 
 BATCH = 8
 STEPS = 3000  # 3 s at 1 kHz

@@ -30,8 +30,9 @@ from conftest import FIXTURES, ROBOT_IDS, get_robot, mj_J_M, random_states
 from jax.test_util import check_jvp, check_vjp
 
 import nsi_jax
-from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target, nullspace
-from nsi_jax.controller import law, project_null, projector
+from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target
+from nsi_jax.law import nullspace
+from nsi_jax.law.controller import law, project_null, projector
 
 # XLA's LLVM backend optimizations make up most of MJX's compile time on CPU (a feedforward
 # evaluation: ~47 s at the default level vs ~13 s at level 0) and buy nothing for the few
@@ -1040,8 +1041,8 @@ def test_held_damping_matrices():
     step index work under vmap (the engine's case). Exact: the same function on the same
     inputs (held) or a copy of the state (1e-6 relative for the fresh case under vmap, float32
     batch-vs-single rounding)."""
-    from nsi_jax.controller import damping_matrices, held_damping_matrices
-    from nsi_jax.dynamics import Terms
+    from nsi_jax.law.controller import damping_matrices, held_damping_matrices
+    from nsi_jax.plant.dynamics import Terms
 
     with x64_off():
         robot = get_robot("panda")

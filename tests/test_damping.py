@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from nsi_jax import damping as dmp
-from nsi_jax import linalg as la
-from nsi_jax import sqrtm
+from nsi_jax.law import damping as dmp
+from nsi_jax.law import linalg as la
+from nsi_jax.law import sqrtm
 
 
 @pytest.fixture(autouse=True)

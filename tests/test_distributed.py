@@ -30,8 +30,8 @@ import pytest
 import yaml
 from conftest import ROOT
 
-from nsi_jax import distributed
 from nsi_jax.errors import ConfigError
+from nsi_jax.runtime import distributed
 
 WORKER = Path(__file__).resolve().with_name("distributed_worker.py")
 CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))

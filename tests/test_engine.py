@@ -16,8 +16,9 @@ import pytest
 from conftest import ROOT
 
 import nsi_jax
-from nsi_jax import ConfigError, engine, metrics
-from nsi_jax.episodes import EpisodeSpec
+from nsi_jax import ConfigError
+from nsi_jax.simulation import engine, metrics
+from nsi_jax.simulation.episodes import EpisodeSpec
 
 # Short episodes (0.15 s) with strong pushes early on, so the metrics have something to show.
 SPEC = EpisodeSpec.from_dict(

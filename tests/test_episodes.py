@@ -12,8 +12,8 @@ import pytest
 
 import nsi_jax
 from nsi_jax import ConfigError
-from nsi_jax.engine import plant_model, push_xfrc
-from nsi_jax.episodes import EpisodeSpec, default_push_bodies, sample
+from nsi_jax.simulation.engine import plant_model, push_xfrc
+from nsi_jax.simulation.episodes import EpisodeSpec, default_push_bodies, sample
 
 SPEC = EpisodeSpec.from_dict(
     {
@@ -175,7 +175,7 @@ def test_payload_changes_the_model_as_sampled(panda):
     d = nsi_jax.make_state(panda, panda.q0, np.zeros(7), model=m)
     np.testing.assert_allclose(d.qfrc_bias, d2.qfrc_bias, rtol=1e-4, atol=1e-4)
     # and the nominal model still gives the payload-free gravity the controller believes in
-    g_nom = nsi_jax.dynamics.gravity_torque(
+    g_nom = nsi_jax.plant.dynamics.gravity_torque(
         panda, panda.mjx_model, d, body_ipos=panda.mjx_model.body_ipos
     )
     d3 = mujoco.MjData(mj)

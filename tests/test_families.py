@@ -1,4 +1,5 @@
-"""The robot-side controllers' laws (nsi_jax.families) against independent numpy implementations.
+"""The robot-side controllers' laws (nsi_jax.files.families) against independent numpy
+implementations.
 
 Each family's published equations are written out below in numpy, in the package's own terms
 (its parameters, its quaternion / log-map error, its SVD-damped pseudo-inverse, its stage order),
@@ -26,8 +27,8 @@ from conftest import get_robot, random_states
 
 import nsi_jax
 from nsi_jax import ConfigError, ControllerConfig, ControllerState, Gains, Target
-from nsi_jax import families as fam
-from nsi_jax.controller import law, rate_limit_step
+from nsi_jax.files import families as fam
+from nsi_jax.law.controller import law, rate_limit_step
 
 JIT_OPTS = {"xla_backend_optimization_level": 0}
 N_STATES = 20
@@ -648,7 +649,7 @@ def test_damped_projectors_finite_gradients_at_singular_J():
     (two equal columns and a zero row) — the reason the packages damp; the SVD form equals the
     solve form there too (kinematic 1e-10: cond(J Jᵀ + λ² I) ≤ |J|²/λ² ~ 1e3 at λ = 0.2, ~1e6 at
     0.01; dynamic 1e-8: cond(A − iλ I) ≤ |A|/λ, with explicit inverses on the numpy side)."""
-    from nsi_jax import damped_pinv as dp
+    from nsi_jax.law import damped_pinv as dp
 
     rng = np.random.default_rng(3)
     with jax.enable_x64(True):
@@ -688,7 +689,7 @@ def test_damped_dynamic_projection_float32():
     """crisp's dynamic projector in float32 at random Panda postures (cond(A) up to ~1e6): the
     complex-shift solve keeps it within 2e-5 of float64 (observed ~5e-6; a solve with
     A² + λ² I, cond(A)², was off by up to 1e-2)."""
-    from nsi_jax import damped_pinv as dp
+    from nsi_jax.law import damped_pinv as dp
 
     robot = get_robot("panda")
     q, qd = random_states(robot, 30, seed=4)

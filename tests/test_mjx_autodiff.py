@@ -1,4 +1,4 @@
-"""nsi_jax._mjx_autodiff: MJX's quat_to_mat, quat_mul and matmul_unroll with our derivatives.
+"""nsi_jax.plant._mjx_autodiff: MJX's quat_to_mat, quat_mul and matmul_unroll with our derivatives.
 
 The installed functions must give MJX's values bit for bit (they run MJX's own code forward),
 gradients equal to MJX's own autodiff, and a backward graph free of the per-index ``pad`` ops
@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from mujoco.mjx._src import math as mjx_math
 
-from nsi_jax import _mjx_autodiff as ours
-from nsi_jax._mjx import mjx  # noqa: F401  (installs the replacements)
+from nsi_jax.plant import _mjx_autodiff as ours
+from nsi_jax.plant._mjx import mjx  # noqa: F401  (installs the replacements)
 
 CASES = {
     "quat_to_mat": lambda rng: (rng.standard_normal((64, 4)),),
@@ -100,7 +100,7 @@ def test_backward_has_no_pads(name):
 
 def test_env_switch_keeps_mjx_original():
     code = (
-        "import nsi_jax._mjx; from nsi_jax import _mjx_autodiff as o; "
+        "import nsi_jax.plant._mjx; from nsi_jax.plant import _mjx_autodiff as o; "
         "from mujoco.mjx._src import math as m; "
         "print(o.installed(), type(m.quat_to_mat).__name__)"
     )

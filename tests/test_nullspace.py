@@ -27,8 +27,8 @@ def _x64():
 
 
 import nsi_jax  # noqa: E402
-from nsi_jax import nullspace as ns  # noqa: E402
 from nsi_jax.benchmarks import cofactors  # noqa: E402
+from nsi_jax.law import nullspace as ns  # noqa: E402
 
 KINDS = ("cofactor", "partitioned", "partitioned_scaled", "orthonormal", "auto")  # auto: max_volume
 # for r ≥ 2 (checked in test_finite_at_singular_jacobian, so not compiled twice here)

@@ -22,9 +22,10 @@ import pytest
 from conftest import suite_xla_cache
 
 import nsi_jax
-from nsi_jax import cache, engine, program_cache
-from nsi_jax.episodes import EpisodeSpec
-from nsi_jax.program_cache import CachedProgram, ProgramCacheWarning
+from nsi_jax.runtime import cache, program_cache
+from nsi_jax.runtime.program_cache import CachedProgram, ProgramCacheWarning
+from nsi_jax.simulation import engine
+from nsi_jax.simulation.episodes import EpisodeSpec
 
 
 @program_cache.register_tree_class
@@ -287,7 +288,7 @@ def test_tree_structures_round_trip_as_plain_data(panda):
         Out(1, 2),
         EpisodeGrads(0, {"b": 1, "a": {"x": 2, "y": None}}, terms),
         (nsi_jax.Gains.default(panda), [1, (2,)], None),
-        engine.EpisodeOutput(nsi_jax.metrics.EpisodeMetrics(*range(17)), 0),
+        engine.EpisodeOutput(nsi_jax.simulation.metrics.EpisodeMetrics(*range(17)), 0),
     ]
     for tree in trees:
         treedef = jax.tree.structure(tree)
@@ -300,7 +301,14 @@ def test_tree_structures_round_trip_as_plain_data(panda):
     # refused with a ValueError or reads back as a structure that rebuilds itself; none
     # crashes the process (a custom node short of children would crash jaxlib's unflatten)
     rng = np.random.default_rng(0)
-    kinds = ["tuple", "list", "dict", "None", "nsi_jax.gains.Gains", program_cache._class_name(Out)]
+    kinds = [
+        "tuple",
+        "list",
+        "dict",
+        "None",
+        "nsi_jax.law.gains.Gains",
+        program_cache._class_name(Out),
+    ]
     auxes = [None, ["a"], ["a", "b"], {"tuple": ["inertia", "inertia"]}, {"tuple": []}, 3]
     samples = [program_cache.tree_to_data(jax.tree.structure(t)) for t in trees]
 
@@ -440,7 +448,7 @@ def test_enable_after_the_first_compile_takes_effect(tmp_path):
 
     code = (
         "import jax, jax.numpy as jnp\n"
-        "from nsi_jax import cache\n"
+        "from nsi_jax.runtime import cache\n"
         "jax.config.update('jax_enable_compilation_cache', False)\n"
         "jax.jit(lambda x: x + 1)(1.0)  # first compile: JAX sets its cache up, switched off\n"
         f"cache.enable({str(tmp_path)!r})\n"
@@ -487,7 +495,7 @@ import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import jax.monitoring as monitoring
 from nsi_jax import cache, engine, program_cache
-from nsi_jax.program_cache import CachedProgram
+from nsi_jax.runtime.program_cache import CachedProgram
 
 folder, mode = sys.argv[1], sys.argv[2]
 cache.enable(folder)

@@ -13,8 +13,9 @@ import pytest
 from conftest import get_robot, random_states
 
 import nsi_jax
-from nsi_jax import ControllerConfig, ControllerState, Target, metrics
-from nsi_jax.controller import law, rate_limit_step
+from nsi_jax import ControllerConfig, ControllerState, Target
+from nsi_jax.law.controller import law, rate_limit_step
+from nsi_jax.simulation import metrics
 from tuning import objective as obj
 
 LIMITED = ControllerConfig(torque_rate_limit_Nm_per_s=1000.0, saturate=False)

@@ -123,7 +123,7 @@ def scratch(tmp_path_factory):
     """A folder to run the README's commands in: tests/ of the repository, a canonical
     runs/panda/gains.yaml (default gains) and a franka_ros2 parameter file."""
     import nsi_jax
-    from nsi_jax.gains_io import save_gains
+    from nsi_jax.files.gains_io import save_gains
 
     d = tmp_path_factory.mktemp("readme")
     (d / "tests").symlink_to(ROOT / "tests")
@@ -216,7 +216,7 @@ def test_output_blocks_match(monkeypatch):
 
 
 def test_yaml_blocks_are_episode_specs():
-    from nsi_jax.episodes import EpisodeSpec
+    from nsi_jax.simulation.episodes import EpisodeSpec
 
     specs = [body for lang, _, body in blocks() if lang == "yaml"]
     assert specs
@@ -225,7 +225,7 @@ def test_yaml_blocks_are_episode_specs():
 
 
 def test_python_blocks_run(monkeypatch):
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     python = [(m, b) for lang, m, b in checked_blocks() if lang == "python"]
     assert python, "README has no python example"

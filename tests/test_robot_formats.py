@@ -19,9 +19,10 @@ import yaml
 from conftest import ROOT, get_robot
 
 import nsi_jax
-from nsi_jax import cli, damping
+from nsi_jax import cli
 from nsi_jax import robot_formats as rf
-from nsi_jax.gains_io import gains_from_dict, gains_to_dict, save_gains
+from nsi_jax.files.gains_io import gains_from_dict, gains_to_dict, save_gains
+from nsi_jax.law import damping
 from nsi_jax.robot_formats import common
 from nsi_jax.robot_formats.common import posture_matrices, task_inertia
 
@@ -647,7 +648,7 @@ def test_crisp_dynamic_projector_regularization_key(panda):
     """With crisp's dynamic projector, λ is crisp's operational_space_regularization (its
     nullspace.regularization, bounded to [1e-6, 1e-4], belongs to the kinematic projector):
     a crisp-family gain set converted back to crisp keeps λ under the right key."""
-    gains, _ = nsi_jax.families.family_default_gains("crisp", panda)
+    gains, _ = nsi_jax.files.families.family_default_gains("crisp", panda)
     options = {"nullspace_projector": "dynamic", "pinv_damping": 0.01}
     rsg, _, _ = rf.convert(gains, panda, "crisp", source_family="crisp", source_options=options)
     params = rsg.extra["params"]

@@ -25,9 +25,10 @@ import yaml
 from conftest import FIXTURES
 
 import nsi_jax
-from nsi_jax import RobotFileNotFoundError, RobotModelError, cache, cli
+from nsi_jax import RobotFileNotFoundError, RobotModelError, cli
 from nsi_jax.cli import options as robot_cli
 from nsi_jax.cli.robot import format_report
+from nsi_jax.runtime import cache
 
 PANDA_DIR = FIXTURES / "panda_public"
 ARM = PANDA_DIR / "panda_arm.xml"
@@ -165,8 +166,8 @@ def test_M_J_g_equal_the_original_with_fingers_held(case):
 def test_nsi_jax_gravity_of_the_welded_hand():
     """nsi_jax's closed-form g(q) (subtree masses) sees the welded fingers: equals the
     original's qfrc_bias, float64 MJX on data from MuJoCo C."""
-    from nsi_jax import dynamics
-    from nsi_jax._mjx import mjx
+    from nsi_jax.plant import dynamics
+    from nsi_jax.plant._mjx import mjx
 
     r = _robot("panda_hand")
     orig, home = _original(HAND)
@@ -265,8 +266,8 @@ def test_pushed_episodes_converge_back_below_1mm(case):
     program compile each), so the suite runs the two structurally different plants; panda_arm
     (the same arm without the welded hand, its M, J, g checked above) runs via the CLI for the
     README figures."""
-    from nsi_jax import engine
-    from nsi_jax.episodes import EpisodeSpec, TimingSpec
+    from nsi_jax.simulation import engine
+    from nsi_jax.simulation.episodes import EpisodeSpec, TimingSpec
 
     r = _robot(case)
     spec = EpisodeSpec(

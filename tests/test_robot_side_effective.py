@@ -17,9 +17,10 @@ import yaml
 from conftest import get_robot
 
 import nsi_jax
-from nsi_jax import cli, families
+from nsi_jax import cli
 from nsi_jax import robot_formats as rf
-from nsi_jax.gains_io import load_gains, save_gains
+from nsi_jax.files import families
+from nsi_jax.files.gains_io import load_gains, save_gains
 from nsi_jax.robot_formats import common, crisp, declarations
 
 FR3 = [f"fr3_joint{i}" for i in range(1, 8)]

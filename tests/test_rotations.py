@@ -19,7 +19,7 @@ def _x64():
         yield
 
 
-from nsi_jax import rotations as ro  # noqa: E402
+from nsi_jax.law import rotations as ro  # noqa: E402
 
 aa = jax.jit(ro.rotation_error_axis_angle)
 qe = jax.jit(ro.rotation_error_quaternion)

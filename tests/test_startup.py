@@ -14,9 +14,10 @@ import time
 import pytest
 from conftest import CACHE_ROOT, FIXTURES
 
-from nsi_jax import _timings, cache, cli
+from nsi_jax import cli
 from nsi_jax.benchmarks import startup
 from nsi_jax.cli import bench
+from nsi_jax.runtime import _timings, cache
 
 HEAVY = ("jax", "jaxlib", "mujoco", "matplotlib", "tqdm")
 FLAG = "--xla_cpu_use_fusion_emitters=false"
@@ -116,13 +117,13 @@ r = {"jax_after_import": "jax" in sys.modules, "mujoco_after_import": "mujoco" i
      "errors_ok": issubclass(nsi_jax.ConfigError, nsi_jax.NsiJaxError),
      "jax_after_errors": "jax" in sys.modules,
      "dir_has_all": all(n in dir(nsi_jax) for n in nsi_jax.__all__),
-     "dir_has_engine": "engine" in dir(nsi_jax)}
+     "dir_has_engine": "simulation" in dir(nsi_jax) and "engine" in dir(nsi_jax.simulation)}
 from nsi_jax import Gains
 r["jax_after_gains"] = "jax" in sys.modules
 r["gains_module"] = Gains.__module__
 r["missing"] = [n for n in nsi_jax.__all__ if not hasattr(nsi_jax, n)]
-r["same_object"] = nsi_jax.load_robot is __import__("nsi_jax.robot").robot.load_robot
-r["engine"] = nsi_jax.engine.__name__
+r["same_object"] = nsi_jax.load_robot is __import__("nsi_jax.plant.robot").plant.robot.load_robot
+r["engine"] = nsi_jax.simulation.engine.__name__
 try:
     nsi_jax.no_such_name
     r["attr_error"] = None
@@ -139,9 +140,10 @@ def test_import_nsi_jax_is_lazy_and_sets_flag():
     assert not r["jax_after_import"] and not r["mujoco_after_import"]
     assert r["errors_ok"] and not r["jax_after_errors"]  # the error types need no jax
     assert r["dir_has_all"] and r["dir_has_engine"]
-    assert r["jax_after_gains"] and r["gains_module"] == "nsi_jax.gains"
+    assert r["jax_after_gains"] and r["gains_module"] == "nsi_jax.law.gains"
     assert r["missing"] == [] and r["same_object"]
-    assert r["engine"] == "nsi_jax.engine"  # submodules as attributes after `import nsi_jax`
+    # submodules as attributes after `import nsi_jax`
+    assert r["engine"] == "nsi_jax.simulation.engine"
     assert r["attr_error"] == "module 'nsi_jax' has no attribute 'no_such_name'"
 
 
@@ -153,13 +155,15 @@ def test_public_names_unchanged():
         *("ControllerConfig", "ControllerState", "control", "torque"),
         *("Terms", "make_state", "terms", "Gains", "Target", "flag_state"),
         *("Robot", "builtin_robots", "load_robot"),
+        *("EpisodeSpec", "simulate", "load_gains", "save_gains"),
     }
     assert set(nsi_jax._LAZY) <= set(nsi_jax.__all__)
 
 
 def test_errors_and_xla_modules_need_no_jax():
     code = (
-        "import sys, nsi_jax.errors, nsi_jax._xla, nsi_jax._timings, nsi_jax.benchmarks.startup\n"
+        "import sys, nsi_jax.errors, nsi_jax.runtime._xla, nsi_jax.runtime._timings,"
+        " nsi_jax.benchmarks.startup\n"
         "print('RESULT ' + __import__('json').dumps({'heavy': sorted({m.split('.')[0] for m in "
         "sys.modules} & {'jax', 'mujoco', 'numpy', 'matplotlib'})}))"
     )
@@ -169,7 +173,7 @@ def test_errors_and_xla_modules_need_no_jax():
 def test_info_and_report_import_no_matplotlib():
     code = (
         "import sys, json\nfrom nsi_jax.cli import main\nfrom nsi_jax.cli.output import Progress\n"
-        "import nsi_jax.report\n"
+        "import nsi_jax.files.report\n"
         "code = main(['info'])\np = Progress(3, enabled=False)\np(3, 3)\np.close()\n"
         "print('RESULT ' + json.dumps({'code': code, 'first': p.first_chunk_s is not None, "
         "'mpl': 'matplotlib' in sys.modules, 'tqdm': 'tqdm' in sys.modules}))"
@@ -187,7 +191,7 @@ _MESH_PROBE = r"""
 import hashlib, json, sys
 if sys.argv[1] == "trimesh_first":
     import trimesh
-from nsi_jax._mjx import mjx
+from nsi_jax.plant._mjx import mjx
 from mujoco.mjx._src import mesh
 after_import = sorted(m for m in ("trimesh", "scipy.spatial") if m in sys.modules)
 import mujoco, numpy as np
@@ -210,7 +214,7 @@ print("RESULT " + json.dumps({
 
 
 def test_mjx_import_defers_the_mesh_libraries_and_hulls_are_unchanged():
-    """nsi_jax._mjx imports MJX without trimesh and scipy.spatial (0.7 s); a mesh model loads
+    """nsi_jax.plant._mjx imports MJX without trimesh and scipy.spatial (0.7 s); a mesh model loads
     them when it needs them, with the same convex hulls as when trimesh was imported first, and
     the modules a later ``import`` gives are the real ones."""
     model = str(FIXTURES / "panda_public" / "panda_hand.xml")

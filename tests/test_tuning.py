@@ -27,8 +27,8 @@ import yaml
 from conftest import CACHE_ROOT, ROOT, short_tuning_settings, short_tuning_spec
 
 import nsi_jax
-from nsi_jax import engine
-from nsi_jax.episodes import EpisodeSpec
+from nsi_jax.simulation import engine
+from nsi_jax.simulation.episodes import EpisodeSpec
 from tuning import objective as ob
 from tuning.params import Parameterization
 from tuning.tuner import (

@@ -13,7 +13,7 @@ FLAG = "--xla_cpu_use_fusion_emitters=false"
 _TIMING = r"""
 import time, numpy as np, jax, jax.numpy as jnp
 import nsi_jax
-from nsi_jax._mjx import mjx
+from nsi_jax.plant._mjx import mjx
 r = nsi_jax.load_robot("panda")
 q = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (64, r.n)), jnp.float32)
 f = jax.jit(jax.vmap(lambda q: mjx.kinematics(r.mjx_model, r.data_template.replace(qpos=q)).xpos))
@@ -73,7 +73,7 @@ def test_warns_when_jax_initialized_first():
 
 
 def test_no_warp_lines_reach_users():
-    p = _run("import nsi_jax; from nsi_jax._mjx import mjx; import mujoco.mjx", None)
+    p = _run("import nsi_jax; from nsi_jax.plant._mjx import mjx; import mujoco.mjx", None)
     assert p.returncode == 0, p.stderr
     assert "warp" not in p.stdout.lower() and "warp" not in p.stderr.lower()
 
@@ -102,7 +102,7 @@ _DEVICES = (
     "    warnings.simplefilter('always')\n"
     "    import nsi_jax\n"
     "import jax\n"
-    "from nsi_jax import _xla\n"
+    "from nsi_jax.runtime import _xla\n"
     "print('DEVICES', len(jax.devices()), 'CORES', len(os.sched_getaffinity(0)))\n"
     "print('ACTION', _xla.devices_state()['action'])\n"
     "print('WARNINGS', [str(x.message) for x in w])\n"

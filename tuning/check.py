@@ -2,9 +2,9 @@
 
 Three steps, each a small pure-ish function over host data:
 
-1. :func:`load_source` reads a canonical file (``nsi_jax.gains_io``) or a robot-side one
+1. :func:`load_source` reads a canonical file (``nsi_jax.files.gains_io``) or a robot-side one
    (``nsi_jax.robot_formats``) and gives the gains, the law the robot will run (our law, or a
-   robot-side family's configuration from ``nsi_jax.families``) and the provenance recorded
+   robot-side family's configuration from ``nsi_jax.files.families``) and the provenance recorded
    at tuning time (the canonical file's ``meta``, or the provenance line of an exported file).
 2. :func:`heldout_setup` rebuilds the held-out disturbance set of that tuning run (spec,
    objective, seed, episode count from the provenance; the tuning defaults where absent), and
@@ -32,13 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nsi_jax import engine
-from nsi_jax.controller import ControllerConfig
-from nsi_jax.episodes import EpisodeSpec, SensingSpec
 from nsi_jax.errors import ConfigError
-from nsi_jax.family_names import FAMILIES
-from nsi_jax.gains import Gains
-from nsi_jax.robot import Robot
+from nsi_jax.files.family_names import FAMILIES
+from nsi_jax.law.controller import ControllerConfig
+from nsi_jax.law.gains import Gains
+from nsi_jax.plant.robot import Robot
+from nsi_jax.simulation import engine
+from nsi_jax.simulation.episodes import EpisodeSpec, SensingSpec
 
 from . import objective as obj
 from . import report
@@ -92,7 +92,7 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
     if fmt not in FORMATS:
         raise ConfigError(f"--format: unknown {fmt!r}; choose one of {', '.join(FORMATS)}")
     if fmt == "canonical":
-        from nsi_jax.gains_io import canonical_family, gains_from_dict, read_yaml
+        from nsi_jax.files.gains_io import canonical_family, gains_from_dict, read_yaml
 
         data = read_yaml(p)
         gains = gains_from_dict(data, robot, source=p)
@@ -116,7 +116,7 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
 def _family_law(family: str | None, options: Mapping[str, Any]) -> ControllerConfig:
     if family is None:
         return ControllerConfig()
-    from nsi_jax.families import family_config
+    from nsi_jax.files.families import family_config
 
     return family_config(family, options)
 
@@ -352,7 +352,7 @@ def margins(
     "peak_limit_mm", "evaluations", ...}``; a margin is ``None`` when even the nominal set
     fails, and carries ``*_at_search_limit: True`` when the whole search range passes.
     """
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     pdir = cache.program_dir() if program_dir == "auto" else program_dir
     pdir = None if pdir is None else Path(pdir)
@@ -435,8 +435,8 @@ def margins_text(m: Mapping[str, Any]) -> str:
 def record_margins(src: CheckSource, robot: Robot, m: Mapping[str, Any]) -> None:
     """Rewrite the canonical file of ``src`` with ``meta.margins = m`` (atomic: the file is
     either the old one or the new one; gains and the rest of ``meta`` unchanged)."""
-    from nsi_jax.gains_io import save_gains
-    from nsi_jax.report import jsonable
+    from nsi_jax.files.gains_io import save_gains
+    from nsi_jax.files.report import jsonable
 
     if src.fmt != "canonical":
         raise ConfigError("--record: only a canonical gains file can hold the margins")

@@ -22,9 +22,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from nsi_jax import cli as base
-from nsi_jax import distributed
 from nsi_jax.cli import caches, options
-from nsi_jax.family_names import FAMILIES  # imports no jax: checks run before jax starts
+from nsi_jax.files.family_names import FAMILIES  # imports no jax: checks run before jax starts
+from nsi_jax.runtime import distributed
 
 
 def add_tune(sub) -> None:
@@ -63,7 +63,7 @@ def add_tune(sub) -> None:
         "--family-options",
         default=None,
         help="the family's law options as a YAML mapping, e.g. '{nullspace_projector: dynamic, "
-        "max_delta_tau_Nm: 0.5}' (nsi_jax.families.OPTIONS; default: the package's defaults)",
+        "max_delta_tau_Nm: 0.5}' (nsi_jax.files.families.OPTIONS; default: the package's defaults)",
     )
     s.add_argument(
         "--freeze",
@@ -134,8 +134,8 @@ def _family_options_arg(args) -> dict:
     """The mapping of ``--family-options`` (YAML text), {} when absent; needs --family."""
     import yaml
 
-    from nsi_jax.config import safe_load
     from nsi_jax.errors import ConfigError
+    from nsi_jax.runtime.config import safe_load
 
     text = getattr(args, "family_options", None)
     if text is None:
@@ -157,7 +157,7 @@ def _family_options_arg(args) -> dict:
 
 def _tune_command(args: argparse.Namespace) -> int:
     """``tune``; with several processes, process 0 then tells the others whether it wrote its
-    outputs (they wait for it in :func:`nsi_jax.distributed.finish`)."""
+    outputs (they wait for it in :func:`nsi_jax.runtime.distributed.finish`)."""
     ok = False
     try:
         rc = _tune(args)
@@ -286,8 +286,8 @@ def _resolved_family_options(args: argparse.Namespace, family: str | None):
     """``--family-options`` resolved against the family's defaults (None without --for)."""
     if family is None:
         return None
-    from nsi_jax import families
     from nsi_jax.errors import ConfigError
+    from nsi_jax.files import families
 
     try:
         return families.resolve_options(family, _family_options_arg(args))
@@ -300,7 +300,7 @@ def _start_gains(args: argparse.Namespace, robot, family: str | None):
     else the defaults (the family's own with --for)."""
     if family is None:
         return options.load_gains_arg(args, robot)
-    from nsi_jax import families
+    from nsi_jax.files import families
 
     if args.gains is None:
         start = families.family_default_gains(family, robot)[0]
@@ -354,7 +354,7 @@ def _family_start(path: str, robot, family: str):
     controller's parameters from that projection."""
     from nsi_jax import robot_formats
     from nsi_jax.errors import ConfigError
-    from nsi_jax.gains_io import canonical_family, gains_from_dict, read_yaml
+    from nsi_jax.files.gains_io import canonical_family, gains_from_dict, read_yaml
 
     try:
         data = read_yaml(path)
@@ -476,8 +476,8 @@ def _check(args: argparse.Namespace) -> int:
             chk.record_margins(src, robot, m)
             print(f"recorded the margins in {src.path} (meta.margins)")
     if args.json is not None:
-        from nsi_jax.atomic import write_text
-        from nsi_jax.report import jsonable
+        from nsi_jax.files.report import jsonable
+        from nsi_jax.runtime.atomic import write_text
 
         write_text(Path(args.json).expanduser(), json.dumps(jsonable(doc), indent=2) + "\n", False)
     caches.remember_programs(hint)

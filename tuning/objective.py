@@ -1,7 +1,8 @@
 """The tuning objective: a per-episode loss from the engine's in-scan accumulators, aggregated
 over a minibatch of episodes by mean or CVaR, and its gradient through the closed loop.
 
-Per episode (no per-step histories; everything comes from :class:`nsi_jax.metrics.EpisodeMetrics`):
+Per episode (no per-step histories; everything comes from
+:class:`nsi_jax.simulation.metrics.EpisodeMetrics`):
 
 ``L = w_p (e_p/s_p)² + w_r (e_r/s_r)² + w_n (e_n/s_n)² + w_e (τ̇_rel/s_e)² + w_s X + w_l Y
 + w_d (1 − c)``
@@ -39,14 +40,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nsi_jax import engine
-from nsi_jax.config import from_dict, to_dict
-from nsi_jax.controller import ControllerConfig
-from nsi_jax.episodes import EpisodeSpec, PushSpec, RandomizationSpec, SensingSpec, TimingSpec
 from nsi_jax.errors import ConfigError
-from nsi_jax.metrics import EpisodeMetrics
-from nsi_jax.program_cache import program_jit, register_tree_class
-from nsi_jax.robot import Robot
+from nsi_jax.law.controller import ControllerConfig
+from nsi_jax.plant.robot import Robot
+from nsi_jax.runtime.config import from_dict, to_dict
+from nsi_jax.runtime.program_cache import program_jit, register_tree_class
+from nsi_jax.simulation import engine
+from nsi_jax.simulation.episodes import (
+    EpisodeSpec,
+    PushSpec,
+    RandomizationSpec,
+    SensingSpec,
+    TimingSpec,
+)
+from nsi_jax.simulation.metrics import EpisodeMetrics
 
 from .params import Parameterization, Theta
 from .risk import Risk, aggregate, parse_risk
@@ -110,7 +117,7 @@ class ObjectiveSpec:
         alone); an empty file gives the defaults. ConfigError names the file and the key."""
         from collections.abc import Mapping
 
-        from nsi_jax.gains_io import read_yaml
+        from nsi_jax.files.gains_io import read_yaml
 
         data = read_yaml(path, "objective file") or {}
         if isinstance(data, Mapping) and "objective" in data:
@@ -204,7 +211,7 @@ class Problem:
 
     def key_parts(self) -> dict[str, Any]:
         """What the traced programs depend on (for the serialized-program cache)."""
-        from nsi_jax.program_cache import robot_digest
+        from nsi_jax.runtime.program_cache import robot_digest
 
         return {
             "tuning_source": _TUNING_SOURCE,
@@ -222,7 +229,7 @@ def _tuning_source() -> str:
     """Digest of the tuning code that the gradient program traces (fixed at import)."""
     from pathlib import Path
 
-    from nsi_jax.program_cache import package_digest
+    from nsi_jax.runtime.program_cache import package_digest
 
     untraced = ("cli.py", "run.py", "report.py")  # the command line, its steps, the reports
     return package_digest(
@@ -239,7 +246,8 @@ def _tree_all_finite(tree) -> jax.Array:
 
 
 #: Reverse mode checkpoints each control step while the carries it keeps (one per step and
-#: episode, :func:`nsi_jax.engine.carry_bytes`) fit in this many bytes, else each window of
+#: episode, :func:`nsi_jax.simulation.engine.carry_bytes`) fit in this many bytes, else each window
+#: of
 #: ``decimate`` steps (``decimate`` times less memory, each step evaluated once more).
 STEP_CARRIES_MAX_BYTES = 2**30
 

@@ -40,7 +40,7 @@ Parameterizations (``kind``):
 
 Robot-side families (``family``, with kind "diagonal"): θ restricted to what the robot-side
 controller's gain file holds, damping as factors on 2√K ("unit_mass"), so that the tuned gains
-export without conversion and are simulated with ``nsi_jax.families.family_config``:
+export without conversion and are simulated with ``nsi_jax.files.families.family_config``:
 
 * ``"franka_ros2"``: one translational, one rotational and one null-space stiffness (3 numbers);
   damping fixed at 2√K (``task_damping`` and ``null_damping`` are empty groups).
@@ -72,10 +72,10 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from nsi_jax.errors import ConfigError
-from nsi_jax.gains import Gains
+from nsi_jax.law.gains import Gains
 
 if TYPE_CHECKING:
-    from nsi_jax.robot import Robot
+    from nsi_jax.plant.robot import Robot
 
 Theta = dict[str, Any]
 """θ: ``{group: array or dict of arrays}`` (see :meth:`Parameterization.shapes`)."""
@@ -187,7 +187,7 @@ class Parameterization:
         if not (isinstance(c, Real) and 0.0 <= c < 1.0):
             raise ConfigError(f"max_coupling: must be in [0, 1), got {c!r}")
         if self.family is not None:
-            from nsi_jax.families import FAMILIES
+            from nsi_jax.files.families import FAMILIES
 
             if self.family not in FAMILIES:
                 raise ConfigError(
@@ -470,9 +470,9 @@ class Parameterization:
 
     def _family_theta(self, gains: Gains, K_task, K_null, clip: bool, dtype) -> Theta:
         """θ of a family parameterization: gains the family cannot hold exactly (per
-        ``nsi_jax.families.family_gains_check``) raise with ``clip=False`` and are otherwise
+        ``nsi_jax.files.families.family_gains_check``) raise with ``clip=False`` and are otherwise
         projected onto it (the mean over the axes / joints that share one number)."""
-        from nsi_jax.families import family_gains_check
+        from nsi_jax.files.families import family_gains_check
 
         issues = family_gains_check(self.family, gains)
         if issues and not clip:

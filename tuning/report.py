@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from nsi_jax import metrics as metrics_lib
-from nsi_jax.report import blank_figure
-from nsi_jax.report import save_png as save_png
+from nsi_jax.files.report import blank_figure
+from nsi_jax.files.report import save_png as save_png
+from nsi_jax.simulation import metrics as metrics_lib
 
 # (key in the summary, label, unit)
 SUMMARY_ROWS = (
@@ -93,7 +93,7 @@ def loss_figure(history: Sequence[Mapping[str, Any]]):
 
 def before_after_figure(before, after, labels: tuple[str, str] = ("before", "after")):
     """Position and rotation error envelopes (median and max over episodes) of two
-    :class:`nsi_jax.engine.SimResult` on the same held-out episodes."""
+    :class:`nsi_jax.simulation.engine.SimResult` on the same held-out episodes."""
     fig = blank_figure(5.5)
     axes = fig.subplots(2, 1, sharex=True)
     for res, label, color in ((before, labels[0], "tab:gray"), (after, labels[1], "tab:blue")):

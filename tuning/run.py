@@ -27,7 +27,7 @@ class TuneJob:
 
     Attributes:
       robot: the :class:`nsi_jax.Robot`.
-      spec: the episodes (:class:`nsi_jax.episodes.EpisodeSpec`).
+      spec: the episodes (:class:`nsi_jax.simulation.episodes.EpisodeSpec`).
       objective: the loss weights (:class:`tuning.objective.ObjectiveSpec`).
       param: θ ⇄ gains (:class:`tuning.params.Parameterization`).
       settings: steps, batch, held-out size, learning rate, seed, gradient mode
@@ -53,7 +53,7 @@ class TuneJob:
         """The controller config of the family's law (None for nsi_jax's own)."""
         if self.family is None:
             return None
-        from nsi_jax import families
+        from nsi_jax.files import families
 
         return families.family_config(self.family, self.family_options)
 
@@ -100,7 +100,7 @@ def run_steps(tuner, state, checkpoint: Path, progress: bool = True):
     """Run the Adam steps from ``state`` (a progress bar on stderr unless ``progress`` is
     False); returns the final state and ``{"first_step_incl_compile_s": ...}``. Raises
     :class:`tuning.tuner.TuneInterrupted` on Ctrl-C (the checkpoint holds the last step)."""
-    from nsi_jax.report import preload_plotting
+    from nsi_jax.files.report import preload_plotting
 
     bar = _bar(tuner.settings.steps, state.step, enabled=progress)
     timings = {"first_step_incl_compile_s": None}
@@ -147,7 +147,7 @@ def evaluate(tuner, theta0, state) -> HeldOut:
 def provenance(job: TuneJob, state, before: dict, after: dict, on_bounds: list) -> dict:
     """``gains.yaml``'s ``meta``: how the gains were made (plain JSON data)."""
     import nsi_jax
-    from nsi_jax.report import jsonable
+    from nsi_jax.files.report import jsonable
 
     s, param = job.settings, job.param
     meta = {
@@ -180,8 +180,8 @@ def write_outputs(
     ``t_process``: ``time.perf_counter()`` at the start of the run."""
     import jax
 
-    from nsi_jax.gains_io import save_gains
-    from nsi_jax.report import jsonable, versions, write_text
+    from nsi_jax.files.gains_io import save_gains
+    from nsi_jax.files.report import jsonable, versions, write_text
 
     from . import report
     from .params import at_bounds
@@ -232,7 +232,7 @@ def tune_into(
 ) -> HeldOut:
     """Run ``job`` and write its outputs into ``out_dir`` (new or empty unless ``overwrite``;
     its checkpoint.npz is continued with ``resume``); returns the :class:`HeldOut` figures.
-    One process; turn the caches on first (:func:`nsi_jax.cache.enable`) to reuse compiled
+    One process; turn the caches on first (:func:`nsi_jax.runtime.cache.enable`) to reuse compiled
     programs."""
     from nsi_jax.cli.options import check_out_dir
 

@@ -25,10 +25,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nsi_jax import cache, distributed, engine
 from nsi_jax.errors import ConfigError, NsiJaxError
-from nsi_jax.program_cache import CachedProgram
-from nsi_jax.report import atomic_write
+from nsi_jax.files.report import atomic_write
+from nsi_jax.runtime import cache, distributed
+from nsi_jax.runtime.program_cache import CachedProgram
+from nsi_jax.simulation import engine
 
 from . import adam as adam_lib
 from .objective import GradOutput, Problem, compiled_combine, compiled_episode_grads, heldout_loss

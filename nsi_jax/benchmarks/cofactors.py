@@ -1,6 +1,6 @@
 """The cofactor null-space basis (r = 1) computed four other ways, for the benchmark only.
 
-:func:`nsi_jax.nullspace.basis_cofactor` computes ``z_i = (−1)^{n+i} det(J_i)`` by an explicit
+:func:`nsi_jax.law.nullspace.basis_cofactor` computes ``z_i = (−1)^{n+i} det(J_i)`` by an explicit
 Laplace expansion written out on the scalar entries (a polynomial in J, finite derivatives
 everywhere, the fastest at batch 1024 forward and reverse). ``python -m
 nsi_jax.benchmarks.nullspace`` compares it with the variants here, which are not used by the
@@ -22,8 +22,8 @@ import itertools
 import jax
 import jax.numpy as jnp
 
-from nsi_jax import nullspace as ns
 from nsi_jax.errors import ConfigError
+from nsi_jax.law import nullspace as ns
 
 COFACTOR_METHODS: tuple[str, ...] = (
     "expansion",
@@ -32,7 +32,7 @@ COFACTOR_METHODS: tuple[str, ...] = (
     "separate_det",
     "lu_adjugate",
 )
-"""``"expansion"`` is :func:`nsi_jax.nullspace.basis_cofactor`; the others are defined here."""
+"""``"expansion"`` is :func:`nsi_jax.law.nullspace.basis_cofactor`; the others are defined here."""
 
 
 @functools.cache
@@ -105,7 +105,7 @@ _MINORS = {
 
 
 def basis_cofactor(J: jax.Array, method: str = "expansion") -> jax.Array:
-    """:func:`nsi_jax.nullspace.basis_cofactor` by ``method`` (one of
+    """:func:`nsi_jax.law.nullspace.basis_cofactor` by ``method`` (one of
     :data:`COFACTOR_METHODS`); Z of shape (1, n).
 
     Raises:

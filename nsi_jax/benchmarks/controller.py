@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import nsi_jax
-from nsi_jax import physics
-from nsi_jax._mjx import mjx
 from nsi_jax.benchmarks._timing import time_call
+from nsi_jax.plant import physics
+from nsi_jax.plant._mjx import mjx
 
 
 def main(argv=None) -> int:

@@ -31,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import nsi_jax  # noqa: F401  (sets the fast-CPU XLA flag before jax starts)
-from nsi_jax import nullspace as ns
 from nsi_jax.benchmarks import cofactors
+from nsi_jax.law import nullspace as ns
 
 BASES: dict[str, Callable[[jax.Array], jax.Array]] = {
     "cofactor/expansion": lambda J: cofactors.basis_cofactor(J, "expansion"),

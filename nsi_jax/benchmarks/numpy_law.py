@@ -4,7 +4,7 @@ One arm, one thread, float64. Per control step: ``mj_step1`` (position and veloc
 ``mj_fullM``, ``mj_jacSite``, numpy Cholesky / solves / ``eigh`` for the inertia-aware damping
 (double diagonalization), the Khatib projector ``P = I − Jᵀ Λ J M⁻¹`` with
 ``Λ = (J M⁻¹ Jᵀ)⁻¹``, the closed-form gravity g(q) (from MuJoCo's subtree masses and centres
-of mass, identical to ``qfrc_bias`` at q̇ = 0 and to :func:`nsi_jax.dynamics.gravity_torque`),
+of mass, identical to ``qfrc_bias`` at q̇ = 0 and to :func:`nsi_jax.plant.dynamics.gravity_torque`),
 τ written to ``qfrc_applied``, then ``mj_step2`` (actuation, acceleration, integration).
 
 :class:`NumpyLaw` computes the same law as :func:`nsi_jax.torque` for the same
@@ -21,11 +21,11 @@ import time
 import mujoco
 import numpy as np
 
-from ..controller import ControllerConfig
-from ..gains import Gains
-from ..robot import Robot
+from ..law.controller import ControllerConfig
+from ..law.gains import Gains
+from ..plant.robot import Robot
 
-_TINY = 1e-12  # as nsi_jax.damping._TINY (√ of a stiffness in the unit-mass design)
+_TINY = 1e-12  # as nsi_jax.law.damping._TINY (√ of a stiffness in the unit-mass design)
 
 
 def full_m(m: mujoco.MjModel, d: mujoco.MjData, out: np.ndarray) -> np.ndarray:
@@ -43,7 +43,8 @@ def _sqrtm_spd(A: np.ndarray) -> np.ndarray:
 
 
 def _ratio_outer(zeta: np.ndarray, k: int) -> np.ndarray:
-    """(k, k) ``√ξ √ξᵀ``: per-axis ratios applied as ``diag(√ξ) D₁ diag(√ξ)`` (nsi_jax.damping)."""
+    """(k, k) ``√ξ √ξᵀ``: per-axis ratios applied as ``diag(√ξ) D₁ diag(√ξ)``
+    (nsi_jax.law.damping)."""
     s = np.sqrt(np.broadcast_to(np.asarray(zeta, np.float64), (k,)))
     return np.outer(s, s)
 
@@ -56,7 +57,7 @@ def _clip_norm(v: np.ndarray, limit: float | None) -> np.ndarray:
 
 def rotation_error(R: np.ndarray, R_d: np.ndarray, convention: str = "axis_angle") -> np.ndarray:
     """World-frame rotation error of ``R R_dᵀ``: axis·angle [rad] or the quaternion vector part
-    (w ≥ 0, the short way), the conventions of :mod:`nsi_jax.rotations`."""
+    (w ≥ 0, the short way), the conventions of :mod:`nsi_jax.law.rotations`."""
     q = np.empty(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R @ R_d.T).reshape(9))
     if q[0] < 0.0:

@@ -16,8 +16,8 @@ import mujoco
 import numpy as np
 
 import nsi_jax
-from nsi_jax._mjx import mjx
 from nsi_jax.benchmarks._timing import time_call
+from nsi_jax.plant._mjx import mjx
 
 
 def mujoco_c_steps_per_s(robot: nsi_jax.Robot, steps: int) -> float:

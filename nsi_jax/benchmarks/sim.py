@@ -46,11 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import nsi_jax
-from nsi_jax import engine
-from nsi_jax._mjx import mjx
 from nsi_jax.benchmarks import numpy_law
-from nsi_jax.dynamics import gravity_torque, make_state
-from nsi_jax.episodes import EpisodeSpec, TimingSpec
+from nsi_jax.plant._mjx import mjx
+from nsi_jax.plant.dynamics import gravity_torque, make_state
+from nsi_jax.simulation import engine
+from nsi_jax.simulation.episodes import EpisodeSpec, TimingSpec
 
 
 def closed_loop_fn(robot, gains, batch: int, chunk: int, steps: int) -> Callable[[], object]:

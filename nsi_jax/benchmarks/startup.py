@@ -37,8 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from nsi_jax._timings import parse_line
-from nsi_jax.cache import CACHE_ENV
+from nsi_jax.runtime._timings import parse_line
+from nsi_jax.runtime.cache import CACHE_ENV
 
 TINY = {"episodes": 8, "duration_s": 0.05}
 TARGETS = {"tiny_cold_s": 30.0, "tiny_warm_s": 8.0, "whole_over_steady": 0.8}

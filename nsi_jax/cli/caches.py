@@ -2,7 +2,7 @@
 compiles, and the warm-start hint that names the programs a command line used last time.
 
 ``simulate``, ``tune`` and ``check`` keep their caches (XLA executables and serialized traced
-programs, see :mod:`nsi_jax.cache`) in ``$NSI_JAX_CACHE_DIR`` if set, else
+programs, see :mod:`nsi_jax.runtime.cache`) in ``$NSI_JAX_CACHE_DIR`` if set, else
 ``$XDG_CACHE_HOME/nsi_jax`` (``~/.cache/nsi_jax``), so a second run with the same robot, spec
 and chunk size skips both the Python tracing and the XLA compile.
 """
@@ -19,16 +19,16 @@ _NOT_IN_PROGRAMS = frozenset(
 
 
 def default_cache_dir() -> Path:
-    """The cache root (see :mod:`nsi_jax.cache`)."""
-    from nsi_jax.cache import default_cache_dir as root
+    """The cache root (see :mod:`nsi_jax.runtime.cache`)."""
+    from nsi_jax.runtime.cache import default_cache_dir as root
 
     return root()
 
 
 def setup_compilation_cache(enabled: bool = True) -> Path | None:
-    """Turn on (or off) both caches of :mod:`nsi_jax.cache`: XLA executables and serialized
+    """Turn on (or off) both caches of :mod:`nsi_jax.runtime.cache`: XLA executables and serialized
     programs. Returns the cache root in use, or None."""
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     if not enabled:
         cache.disable()
@@ -45,12 +45,13 @@ def program_hint(command: str, args: argparse.Namespace) -> dict:
 
 def warm_start(command: str, args: argparse.Namespace) -> dict | None:
     """Start loading, in background threads, the compiled programs that the last run of the
-    same command line used (:func:`nsi_jax.program_cache.prefetch`): they load while this run
+    same command line used (:func:`nsi_jax.runtime.program_cache.prefetch`): they load while this
+    run
     still imports, reads its robot and samples episodes. Each program's first call checks its
     own key, so a stale hint costs some background work, never a wrong program. Call it after
     :func:`setup_compilation_cache` (the background compiles read JAX's cache too). Returns the
     hint to pass to :func:`remember_programs` at the end (None when the caches are off)."""
-    from nsi_jax import cache, program_cache
+    from nsi_jax.runtime import cache, program_cache
 
     folder = cache.program_dir()
     if folder is None:
@@ -64,6 +65,6 @@ def remember_programs(hint: dict | None) -> None:
     """Record the programs this run used under ``hint`` (from :func:`warm_start`)."""
     if hint is None:
         return
-    from nsi_jax import cache, program_cache
+    from nsi_jax.runtime import cache, program_cache
 
     program_cache.remember(cache.program_dir(), hint)

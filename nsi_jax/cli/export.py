@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from nsi_jax.errors import ConfigError
-from nsi_jax.family_names import FAMILIES
+from nsi_jax.files.family_names import FAMILIES
 
 from . import options
 
@@ -64,17 +64,19 @@ def destination(path: str, force: bool) -> Path:
 
 
 def _read_canonical(path: Path) -> dict:
-    from nsi_jax.gains_io import read_yaml
+    from nsi_jax.files.gains_io import read_yaml
 
     data = read_yaml(path)
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{path}: expected the canonical gains mapping (see nsi_jax.gains_io)")
+        raise ConfigError(
+            f"{path}: expected the canonical gains mapping (see nsi_jax.files.gains_io)"
+        )
     return dict(data)
 
 
 def run(args: argparse.Namespace, assessors: Sequence[str] = ()) -> int:
     """``nsi-jax export GAINS --format F -o FILE``."""
-    from nsi_jax.gains_io import canonical_family, gains_from_dict
+    from nsi_jax.files.gains_io import canonical_family, gains_from_dict
     from nsi_jax.robot_formats import format_module, write
 
     src = Path(args.gains).expanduser()

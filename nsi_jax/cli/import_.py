@@ -32,7 +32,7 @@ def add(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     """``nsi-jax import FILE --format F -o gains.yaml``."""
     import nsi_jax
-    from nsi_jax.gains_io import save_gains
+    from nsi_jax.files.gains_io import save_gains
     from nsi_jax.robot_formats import format_module, read
 
     src = Path(args.file).expanduser()

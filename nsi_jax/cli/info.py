@@ -18,7 +18,7 @@ def run(_args: argparse.Namespace) -> int:
     import numpy as np
 
     import nsi_jax
-    from nsi_jax import _xla
+    from nsi_jax.runtime import _xla
 
     state = nsi_jax.flag_state()
     print(f"nsi_jax     {nsi_jax.__version__}")

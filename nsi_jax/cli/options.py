@@ -110,8 +110,8 @@ def robot_from_args(args: argparse.Namespace):
 
 def add_distributed_args(parser: argparse.ArgumentParser) -> None:
     """``--coordinator``, ``--num-processes``, ``--process-id``, ``--distributed-timeout``
-    (:func:`nsi_jax.distributed.spec_from_args` reads them; imports no jax)."""
-    from nsi_jax.distributed import DEFAULT_TIMEOUT_S
+    (:func:`nsi_jax.runtime.distributed.spec_from_args` reads them; imports no jax)."""
+    from nsi_jax.runtime.distributed import DEFAULT_TIMEOUT_S
 
     g = parser.add_argument_group(
         "several processes (jax.distributed; run the same command on every process)"
@@ -179,7 +179,7 @@ def with_ros_names(robot, args: argparse.Namespace):
 def load_spec_arg(args: argparse.Namespace, robot, default):
     """The episode spec of ``--spec`` (or ``default``) with ``--duration`` applied, its push
     bodies checked on ``robot``; errors name the option."""
-    from nsi_jax.episodes import EpisodeSpec, push_body_ids
+    from nsi_jax.simulation.episodes import EpisodeSpec, push_body_ids
 
     spec = default
     if args.spec is not None:
@@ -200,7 +200,7 @@ def load_spec_arg(args: argparse.Namespace, robot, default):
 def load_gains_arg(args: argparse.Namespace, robot):
     """The canonical gains file of ``--gains``, or the default gains."""
     import nsi_jax
-    from nsi_jax.gains_io import load_gains
+    from nsi_jax.files.gains_io import load_gains
 
     if args.gains is None:
         return nsi_jax.Gains.default(robot)

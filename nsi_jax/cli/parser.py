@@ -73,8 +73,8 @@ def main(argv: Sequence[str] | None = None, extensions: Sequence[Extension] = ()
     """Parse ``argv`` (default ``sys.argv[1:]``) and run the command; returns the exit status
     (2 and one line on stderr for a user error)."""
     import nsi_jax  # noqa: F401  (sets the XLA flag before jax starts; imports no jax)
-    from nsi_jax import distributed
     from nsi_jax.errors import NsiJaxError
+    from nsi_jax.runtime import distributed
 
     args = build_parser(tuple(extensions)).parse_args(argv)
     options.CLI_OPTIONS = options.robot_options(args)
@@ -114,13 +114,13 @@ def exit_now(code: int) -> None:
     ``os._exit``. A process that joined ``jax.distributed`` and succeeded exits normally
     instead (jax shuts the distributed client down at exit, waiting for every process); one
     that failed leaves at once, so the others see it gone within the heartbeat time-out
-    (:mod:`nsi_jax.distributed`) instead of waiting at jax's shutdown barrier. The console
+    (:mod:`nsi_jax.runtime.distributed`) instead of waiting at jax's shutdown barrier. The console
     script and ``python -m`` use it;
     ``main()`` itself returns as before (tests call it in-process).
     """
     import logging
 
-    from nsi_jax import _xla
+    from nsi_jax.runtime import _xla
 
     if "jax" in sys.modules:
         from jax._src import distributed as jax_distributed

@@ -1,5 +1,5 @@
 """``nsi-jax robot inspect`` (what :func:`nsi_jax.load_robot` understood of a model, its
-:class:`~nsi_jax.robot_plant.LoadReport`, as text) and ``nsi-jax robot init`` (the
+:class:`~nsi_jax.plant.robot_plant.LoadReport`, as text) and ``nsi-jax robot init`` (the
 ``robot.yaml`` that makes the same load repeatable: ``load_robot("path/to/robot.yaml")``).
 """
 
@@ -17,7 +17,7 @@ from nsi_jax.errors import ConfigError
 from . import options
 
 if TYPE_CHECKING:
-    from nsi_jax.robot import Robot
+    from nsi_jax.plant.robot import Robot
 
 
 def _inspect(args: argparse.Namespace) -> int:
@@ -204,7 +204,7 @@ def write_robot_yaml(robot: Robot, path: str | Path, force: bool = False, name: 
     ``force``."""
     import yaml
 
-    from nsi_jax.report import atomic_write
+    from nsi_jax.files.report import atomic_write
 
     p = Path(path).expanduser()
     if p.exists() and not force:

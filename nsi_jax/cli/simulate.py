@@ -16,7 +16,7 @@ from . import caches, options
 from .output import Progress
 
 if TYPE_CHECKING:
-    from nsi_jax._timings import Phases
+    from nsi_jax.runtime._timings import Phases
 
 
 def add(sub) -> None:
@@ -52,7 +52,7 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nsi_jax._timings import Phases
+    from nsi_jax.runtime._timings import Phases
 
     phases = Phases()
     try:
@@ -71,7 +71,7 @@ def _check_args(args: argparse.Namespace):
     if args.chunk_size < 1:
         raise ConfigError(f"--chunk-size: must be >= 1, got {args.chunk_size}")
     out = Path(args.out).expanduser()
-    from nsi_jax import distributed
+    from nsi_jax.runtime import distributed
 
     dist = distributed.spec_from_args(args)  # several processes: only process 0 writes
     writer = dist is None or dist.process_id == 0
@@ -93,9 +93,11 @@ def _run(args: argparse.Namespace, phases: Phases) -> int:
         cache = caches.setup_compilation_cache(not args.no_cache)
         # the start-up hints prefetch for one process (several load at their first call)
         hint = caches.warm_start("simulate", args) if dist is None else None
-        from nsi_jax import distributed, engine, report
-        from nsi_jax.episodes import EpisodeSpec
-        from nsi_jax.metrics import aggregate
+        from nsi_jax.files import report
+        from nsi_jax.runtime import distributed
+        from nsi_jax.simulation import engine
+        from nsi_jax.simulation.episodes import EpisodeSpec
+        from nsi_jax.simulation.metrics import aggregate
     if dist is not None:  # before anything touches JAX (exit 2 if the processes do not join)
         distributed.setup(dist)
         writer = distributed.is_writer()
@@ -171,8 +173,8 @@ def _meta(args: argparse.Namespace, robot, gains, spec, cache, wall: dict) -> di
     """metrics.json's ``meta``: the inputs, versions, devices and wall times of the run."""
     import jax
 
-    from nsi_jax import report
-    from nsi_jax.gains_io import gains_to_dict
+    from nsi_jax.files import report
+    from nsi_jax.files.gains_io import gains_to_dict
 
     return {
         "robot": robot.name,
@@ -194,7 +196,8 @@ def _meta(args: argparse.Namespace, robot, gains, spec, cache, wall: dict) -> di
 def _write(result, out: Path, robot, meta: dict, phases: Phases, several: bool) -> list[str]:
     """Write the outputs; with several processes, tell the others whether that worked (they
     wait for it, and fail if it failed)."""
-    from nsi_jax import distributed, report
+    from nsi_jax.files import report
+    from nsi_jax.runtime import distributed
 
     written = False
     try:

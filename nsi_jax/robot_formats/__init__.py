@@ -14,7 +14,7 @@ law facts): ``franka_ros2``, ``crisp``, ``cartesian_impedance_controller``.
   ``strict`` refuses any change; atomic write, never overwriting without ``force``; a refused or
   failed export leaves no file behind).
 
-Re-simulating what the robot will do: ``nsi_jax.families.family_config(rsg.family,
+Re-simulating what the robot will do: ``nsi_jax.files.families.family_config(rsg.family,
 rsg.options)`` with ``rsg.gains`` (see :mod:`nsi_jax.robot_formats.common`).
 """
 
@@ -247,7 +247,7 @@ def read(
     mod = format_module(family)
     if robot is not None:
         mod.check_robot(robot)
-    from ..gains_io import read_yaml
+    from ..files.gains_io import read_yaml
 
     p = Path(path).expanduser()
     data = read_yaml(p, "file")
@@ -333,7 +333,7 @@ def write(
         (without ``clip``), any change with ``strict``, an existing ``path`` without
         ``force``, an unwritable destination. Nothing is left behind on error.
     """
-    from ..atomic import write_text
+    from ..runtime.atomic import write_text
 
     mod = format_module(rsg.family)
     mod.check_robot(robot)

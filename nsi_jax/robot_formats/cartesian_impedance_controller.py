@@ -169,7 +169,7 @@ def options_to_params(options: dict, projector: str | None = None) -> tuple[dict
 
 
 def from_params(params: dict, robot, where: str):
-    from ..gains import Gains
+    from ..law.gains import Gains
 
     k = np.array([number(params, key, where) for key in STIFFNESS_KEYS])
     for key, v in zip(STIFFNESS_KEYS, k, strict=True):

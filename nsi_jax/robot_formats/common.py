@@ -5,7 +5,7 @@ documented range), flat/nested parameter maps, checks (finite, sign, ranges, rob
 
 Conventions. Inside nsi_jax, a robot-side file's gains are a plain canonical :class:`Gains` *in
 that controller's own convention* (its orientation error, its damping form), plus the
-law-affecting ``options`` of :func:`nsi_jax.families.family_config`; re-simulating a
+law-affecting ``options`` of :func:`nsi_jax.files.families.family_config`; re-simulating a
 :class:`RobotSideGains` is ``family_config(rsg.family, rsg.options)`` with ``rsg.gains``.
 Damping that the controller derives as ``2√K`` is ``"unit_mass"`` with ratio 1; a factor on
 ``2√K`` is ``"unit_mass"`` with that ratio; absolute damping is ``"absolute"``.
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..family_names import FAMILIES as FAMILIES
+from ..files.family_names import FAMILIES as FAMILIES
 
 # Relative changes below this are float32 rounding of the written numbers, not a change.
 REL_TOL = 1e-6
@@ -221,7 +221,7 @@ def _ratio_scaling(D1: np.ndarray, zeta: np.ndarray) -> np.ndarray:
 
 
 def inertia_damping_np(K: np.ndarray, inertia: np.ndarray, zeta) -> np.ndarray:
-    """Double-diagonalization damping (as :func:`nsi_jax.damping.inertia_damping`), numpy:
+    """Double-diagonalization damping (as :func:`nsi_jax.law.damping.inertia_damping`), numpy:
     ``D = diag(√ξ) 2 F sqrtm(F⁻¹ K F⁻ᵀ) Fᵀ diag(√ξ)``, ``inertia = F Fᵀ``."""
     F = np.linalg.cholesky(0.5 * (inertia + inertia.T))
     X = np.linalg.solve(F, K)  # F⁻¹ K

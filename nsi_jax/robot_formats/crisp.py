@@ -19,7 +19,7 @@ Keys (``<controller>: ros__parameters:``) and their declarations: :mod:`.declara
 
 The rotation error is the log map (axis-angle), as ours: no factor. The other law options
 (projector, regularization, torque-rate clamp, error clip, null torque clip, output filter,
-Coriolis) are :data:`nsi_jax.families.OPTIONS`; every other declared parameter is passed
+Coriolis) are :data:`nsi_jax.files.families.OPTIONS`; every other declared parameter is passed
 through as read.
 """
 
@@ -240,7 +240,7 @@ def _complete(robot, params: dict, notes: list[str]) -> dict:
 
 
 def options_to_params(options: dict, projector: str | None = None) -> tuple[dict, list[str]]:
-    """crisp parameters of the law options (:data:`nsi_jax.families.OPTIONS`)."""
+    """crisp parameters of the law options (:data:`nsi_jax.files.families.OPTIONS`)."""
     out: dict = {}
     changes: list[str] = []
     # the projector decides which regularization key λ goes to; it is written by from_law
@@ -336,7 +336,7 @@ def _isotropic_blocks(k: np.ndarray, d: np.ndarray) -> bool:
 def from_params(params: dict, robot, where: str):
     """(Gains the controller runs, in crisp's convention; options) from the flat parameters:
     stiffness after crisp's clamp, damping from the parameters as written (module docstring)."""
-    from ..gains import Gains
+    from ..law.gains import Gains
 
     k_param = np.array([number(params, key, where) for key in STIFFNESS_KEYS])
     for key, v in zip(STIFFNESS_KEYS, k_param, strict=True):

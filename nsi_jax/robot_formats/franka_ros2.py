@@ -17,7 +17,7 @@ torque-rate clamp; the robot adds gravity itself.
 franka_ros (ROS 1): since 2018-11 the same quaternion-vector error, plus a 1 Nm per step
 torque-rate clamp; its ``compliance_param.cfg`` has defaults 200 / 10 / 0.5 and ranges 0–400,
 0–30, 0–100 (emulated with ``family_config("cartesian_impedance_controller", ...)``, see
-:mod:`nsi_jax.families`).
+:mod:`nsi_jax.files.families`).
 
 Ranges checked on export: the controller has none, so the robot's ``gain_bounds`` apply (the
 built-in Panda's 10–3000 N/m and 1–300 Nm/rad are the commonly quoted Franka limits, for which
@@ -152,7 +152,7 @@ def options_to_params(options: dict, projector: str | None = None) -> tuple[dict
 
 def from_params(params: dict, robot, where: str):
     """(Gains in franka_ros2's convention, options) from the flat parameters."""
-    from ..gains import Gains
+    from ..law.gains import Gains
 
     v = {}
     for p in PARAMS:

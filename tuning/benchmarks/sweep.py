@@ -22,7 +22,7 @@ def sweep(robot, scales, episodes: int, seed: int):
     import numpy as np
 
     import nsi_jax
-    from nsi_jax import engine
+    from nsi_jax.simulation import engine
 
     from .. import objective as ob
     from ..params import Parameterization
@@ -43,7 +43,7 @@ def sweep(robot, scales, episodes: int, seed: int):
 
 
 def figure(rows):
-    from nsi_jax.report import blank_figure
+    from nsi_jax.files.report import blank_figure
 
     fig = blank_figure(3.8)
     ax = fig.subplots(1, 1)
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     inside = best[0] not in (DEFAULT_SCALES[0], DEFAULT_SCALES[-1])
     print(f"minimum at s = {best[0]:g} ({'interior' if inside else 'AT THE EDGE'})")
     if a.out:
-        from nsi_jax.report import save_png
+        from nsi_jax.files.report import save_png
 
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -492,7 +492,7 @@ def _first_and_warm(first: float, warm: Sequence[float]) -> float:
 def forward_program(ctx: Context):
     """The forward minibatch loss ``(θ, episodes, valid) -> (loss, terms)``, jitted, through
     the serialized-program cache (a fresh object: its load/compile is the caller's cost)."""
-    from nsi_jax.program_cache import CachedProgram, program_jit
+    from nsi_jax.runtime.program_cache import CachedProgram, program_jit
 
     from ..objective import loss_fn
 
@@ -534,7 +534,7 @@ class BlackBox:
         import jax
         import jax.numpy as jnp
 
-        from nsi_jax import engine
+        from nsi_jax.simulation import engine
 
         from ..tuner import place
 
@@ -751,7 +751,7 @@ def run_fd(ctx: Context, trace: Trace) -> Trace:
 
 
 def figure(traces: Sequence[Trace], kinds: Sequence[str]):
-    from nsi_jax.report import blank_figure
+    from nsi_jax.files.report import blank_figure
 
     fig = blank_figure(3.4 * len(kinds))
     axes = fig.subplots(len(kinds), 2, squeeze=False)
@@ -784,8 +784,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import dataclasses as dc
 
     import nsi_jax
-    from nsi_jax import cache
-    from nsi_jax.episodes import push_body_ids
+    from nsi_jax.runtime import cache
+    from nsi_jax.simulation.episodes import push_body_ids
 
     root = cache.enable() if not args.no_cache else None
     from .. import objective as obj
@@ -824,7 +824,7 @@ def _run_kind(args, kind: str, robot, spec, settings, cma, traces: list[Trace]) 
     """Every method of ``args`` on one parameterization (traces appended to ``traces``);
     returns its setup figures (free parameters, start loss, first evaluation, prewarm)."""
     import nsi_jax
-    from nsi_jax import cache
+    from nsi_jax.runtime import cache
 
     from .. import objective as obj
     from ..params import Parameterization
@@ -922,7 +922,7 @@ def _write(out: Path, args, report: dict, traces, robot, spec, cma, t_process: f
     """The JSON file and the figure of the run."""
     import jax
 
-    from nsi_jax.report import jsonable, versions, write_text
+    from nsi_jax.files.report import jsonable, versions, write_text
 
     from ..report import save_png
 

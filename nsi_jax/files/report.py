@@ -1,5 +1,5 @@
 """Reports of a batched simulation: a text summary table, ``metrics.json``, ``episodes.csv`` and
-two plots (``envelope.png``, ``by_body.png``), from an :class:`nsi_jax.engine.SimResult`.
+two plots (``envelope.png``, ``by_body.png``), from an :class:`nsi_jax.simulation.engine.SimResult`.
 
 Every file is written atomically (a temporary file in the output folder, then ``os.replace``),
 so an interrupted run never leaves a half-written file under a final name. Plots use
@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from .atomic import atomic_write as atomic_write
-from .atomic import write_text as write_text
-from .metrics import SUMMARY_ROWS, aggregate
+from ..runtime.atomic import atomic_write as atomic_write
+from ..runtime.atomic import write_text as write_text
+from ..simulation.metrics import SUMMARY_ROWS, aggregate
 
 if TYPE_CHECKING:
-    from .engine import SimResult
-    from .robot import Robot
+    from ..plant.robot import Robot
+    from ..simulation.engine import SimResult
 
 OUTPUT_FILES = ("metrics.json", "episodes.csv", "envelope.png", "by_body.png")
 
@@ -55,7 +55,8 @@ def _fmt(x: float | None) -> str:
 
 
 def summary_table(agg: Mapping[str, Any]) -> str:
-    """Aligned text table (metric, unit, mean, p95, max) of :func:`nsi_jax.metrics.aggregate`,
+    """Aligned text table (metric, unit, mean, p95, max) of
+    :func:`nsi_jax.simulation.metrics.aggregate`,
     followed by the episode count, diverged count and settled fraction."""
     rows = [("metric", "unit", "mean", "p95", "max")]
     for key, st in agg["metrics"].items():
@@ -87,7 +88,7 @@ def summary_table(agg: Mapping[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# plain JSON data (files are written by nsi_jax.atomic)
+# plain JSON data (files are written by nsi_jax.runtime.atomic)
 
 
 def jsonable(x: Any) -> Any:
@@ -111,7 +112,7 @@ def versions() -> dict[str, str]:
     import jax
     import jaxlib
 
-    from . import __version__
+    from .. import __version__
 
     return {
         "nsi_jax": __version__,

@@ -1,7 +1,7 @@
 """How nsi_jax jits the programs it runs: :func:`program_jit` and its XLA options.
 
 A leaf module (it imports only jax): the episode, sampler and gradient programs are jitted
-with it, and :mod:`nsi_jax.program_cache` compiles their serialized copies with the same
+with it, and :mod:`nsi_jax.runtime.program_cache` compiles their serialized copies with the same
 :data:`COMPILER_OPTIONS`.
 """
 
@@ -12,7 +12,8 @@ from collections.abc import Callable
 import jax
 
 # XLA options of every nsi_jax program; the jitted function (``program_jit``) and its
-# serialized copy (nsi_jax.program_cache) compile alike, so results do not depend on the cache
+# serialized copy (nsi_jax.runtime.program_cache) compile alike, so results do not depend on the
+# cache
 # folder.
 # XLA's while-loop-invariant code motion is off: it hoists loop-invariant work out of the time
 # scans, and once a per-episode invariant (the held pose, a push's parameters) meets MJX's
@@ -27,7 +28,8 @@ COMPILER_OPTIONS: dict[str, str] = {"xla_disable_hlo_passes": "while-loop-invari
 
 def program_jit(fn: Callable) -> Callable:
     """``jax.jit`` with :data:`COMPILER_OPTIONS`: how nsi_jax jits the programs it runs
-    (a :class:`~nsi_jax.program_cache.CachedProgram` compiles its serialized copy with the same
+    (a :class:`~nsi_jax.runtime.program_cache.CachedProgram` compiles its serialized copy with the
+    same
     options and exports ``fn`` itself, so no other jit argument would reach the copy: none is
     taken)."""
     return jax.jit(fn, compiler_options=COMPILER_OPTIONS)

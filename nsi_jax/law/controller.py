@@ -14,7 +14,7 @@ the torque-rate limit. Order of the output stages, as on the robot: error clippi
 change of τ − g per step (``max_delta_tau_Nm``: franka_ros, crisp, Mayr) → its output low-pass
 filter (crisp) → the robot's torque-rate limiter (``torque_rate_limit_Nm_per_s``: libfranka's)
 → + g → saturation of the total τ to the actuator limits.
-The robot-side controllers' laws are configurations of this one law: :mod:`nsi_jax.families`.
+The robot-side controllers' laws are configurations of this one law: :mod:`nsi_jax.files.families`.
 """
 
 from __future__ import annotations
@@ -26,15 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import ConfigError
+from ..plant._mjx import mjx
+from ..plant.dynamics import Terms, coriolis_times, terms
+from ..plant.robot import Robot
+from ..plant.target import Target
 from . import damped_pinv, nullspace, rotations
 from . import damping as dmp
 from . import linalg as la
-from ._mjx import mjx
-from .dynamics import Terms, coriolis_times, terms
-from .errors import ConfigError
 from .gains import Gains
-from .robot import Robot
-from .target import Target
 
 PROJECTORS = ("dynamic", "kinematic", "none")
 BASES = nullspace.BASIS_KINDS  # auto, cofactor, max_volume, partitioned[_scaled], orthonormal
@@ -68,7 +68,8 @@ class ControllerConfig:
       task_inertia_damping: λ in ``Λ = (J M⁻¹ Jᵀ + λ² I)⁻¹`` (feedforward and inertia-aware
         damping), keeps Λ finite at singular J; relative effect ~ λ²·|Λ| at regular postures.
       control_dt_s: control period for the rate limit [s]; None = the model timestep.
-      damping_update_steps: in a closed loop (``nsi_jax.sim.rollout``, the episode engine,
+      damping_update_steps: in a closed loop (``nsi_jax.simulation.sim.rollout``, the episode
+      engine,
         or :func:`control` given the step index), the inertia-aware damping matrices are
         recomputed every this many control steps and held in between (10 = 100 Hz at 1 kHz):
         they depend on the posture only, which moves little in 10 ms, and computing them (two
@@ -76,7 +77,7 @@ class ControllerConfig:
         without a step index (:func:`torque`, :func:`law`) always compute them fresh.
       pinv_damping: None (default): the projector is built on the null-space basis Z (above).
         A number λ ≥ 0: the robot-side form built on the damped pseudo-inverse of J instead
-        (:mod:`nsi_jax.damped_pinv`): "kinematic" ``I − Jᵀ (J Jᵀ + λ² I)⁻¹ J`` (franka_ros2,
+        (:mod:`nsi_jax.law.damped_pinv`): "kinematic" ``I − Jᵀ (J Jᵀ + λ² I)⁻¹ J`` (franka_ros2,
         Mayr's controller: λ = 0.2, which leaks into the task), "dynamic"
         ``I − Jᵀ Mx J M⁻¹`` with ``Mx = (A² + λ² I)⁻¹ A``, ``A = J M⁻¹ Jᵀ`` (crisp).
         Both equal the packages' SVD form ``V diag(σ/(σ² + λ²)) Uᵀ``.
@@ -305,7 +306,7 @@ def feedforward_force(
 ) -> jax.Array:
     """(6,) ``Λ ẍ_d + μ ẋ_d`` with ``μ ẋ_d = Λ (J M⁻¹ C J̄ ẋ_d − J̇ J̄ ẋ_d)``.
 
-    ``C_times`` is ``C(q, q̇) J̄ ẋ_d`` (n,) from :func:`nsi_jax.dynamics.coriolis_times`; None
+    ``C_times`` is ``C(q, q̇) J̄ ẋ_d`` (n,) from :func:`nsi_jax.plant.dynamics.coriolis_times`; None
     drops the Coriolis part (exact when q̇ = 0).
     """
     LM = la.cholesky(0.5 * (t.M + t.M.T))
@@ -398,7 +399,8 @@ def control(
 
     Args:
       robot: the robot (static). data: ``mjx.Data`` from :func:`nsi_jax.make_state` or
-        :func:`nsi_jax.physics.prepare`. gains, target, state: pytrees. config: static options.
+        :func:`nsi_jax.plant.physics.prepare`. gains, target, state: pytrees. config: static
+        options.
       model: model override (e.g. a randomized payload), default ``robot.mjx_model``.
       step: control step index, the same for every episode of a batch (e.g. the scan index);
         with it, inertia-aware damping is updated every ``config.damping_update_steps`` steps

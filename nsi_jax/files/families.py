@@ -1,4 +1,5 @@
-"""The robot-side controllers' laws as configurations of our one law (:mod:`nsi_jax.controller`).
+"""The robot-side controllers' laws as configurations of our one law
+(:mod:`nsi_jax.law.controller`).
 
 A gain set tuned in simulation is only worth exporting if the simulation runs the law the robot
 will run. Each robot-side controller ("family") is therefore a :class:`ControllerConfig` of the
@@ -79,13 +80,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .controller import PROJECTORS, ControllerConfig
-from .errors import ConfigError
+from ..errors import ConfigError
+from ..law.controller import PROJECTORS, ControllerConfig
+from ..law.gains import Gains
 from .family_names import FAMILIES as FAMILIES
-from .gains import Gains
 
 if TYPE_CHECKING:
-    from .robot import Robot
+    from ..plant.robot import Robot
 
 # Every option a robot-side file can carry (the shared interface of issue 11), plus three
 # crisp-only ones that change its law: nullspace.max_tau, filter.output_torque and

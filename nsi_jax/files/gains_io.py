@@ -45,11 +45,11 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from .atomic import write_text
-from .config import safe_load
-from .errors import ConfigError
-from .gains import DAMPING_MODES, Gains
-from .robot import Robot
+from ..errors import ConfigError
+from ..law.gains import DAMPING_MODES, Gains
+from ..plant.robot import Robot
+from ..runtime.atomic import write_text
+from ..runtime.config import safe_load
 
 FORMAT_KEY = "nsi_jax_gains"
 FORMAT_VERSION = 1
@@ -142,7 +142,8 @@ def save_gains(
             f"{p}: file exists; choose another path or pass overwrite=True to replace it"
         )
     header = (
-        "# nsi_jax gains, format: nsi_jax/gains_io.py. Task rows/cols: x y z rx ry rz (world\n"
+        "# nsi_jax gains, format: nsi_jax/files/gains_io.py. Task rows/cols: x y z rx ry rz"
+        " (world\n"
         "# frame); stiffness [N/m | Nm/rad]; damping: ratios or [N s/m | Nm s/rad] by mode.\n"
     )
     text = header + yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)

@@ -14,12 +14,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import physics, rotations
-from ._mjx import mjx
-from .controller import ControllerConfig, ControllerState, control
-from .gains import Gains
-from .robot import Robot
-from .target import Target
+from ..law import rotations
+from ..law.controller import ControllerConfig, ControllerState, control
+from ..law.gains import Gains
+from ..plant import physics
+from ..plant._mjx import mjx
+from ..plant.robot import Robot
+from ..plant.target import Target
 
 
 class StepRecord(NamedTuple):

@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from .config import from_dict, load_yaml, to_dict
-from .errors import ConfigError
-from .jit import program_jit
-from .program_cache import register_tree_class
-from .robot import Robot
+from ..errors import ConfigError
+from ..plant.robot import Robot
+from ..runtime.config import from_dict, load_yaml, to_dict
+from ..runtime.jit import program_jit
+from ..runtime.program_cache import register_tree_class
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
 PULSE_SHAPES = ("rect", "half_sine")

@@ -82,8 +82,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from ..errors import ConfigError
 from . import linalg as la
-from .errors import ConfigError
 
 __all__ = [
     "BASIS_KINDS",

@@ -25,24 +25,27 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import cache, distributed, metrics, nullspace, physics, rotations
-from . import linalg as la
-from ._mjx import mjx
-from .controller import (
+from ..errors import ConfigError
+from ..law import linalg as la
+from ..law import nullspace, rotations
+from ..law.controller import (
     ControllerConfig,
     ControllerState,
     joint_velocity_for_feedforward,
     law,
     rate_limit_step,
 )
-from .dynamics import coriolis_times, gravity_torque, terms
+from ..law.gains import Gains
+from ..plant import physics
+from ..plant._mjx import mjx
+from ..plant.dynamics import coriolis_times, gravity_torque, terms
+from ..plant.robot import Robot
+from ..plant.target import Target
+from ..runtime import cache, distributed
+from ..runtime.program_cache import CachedProgram, program_jit, register_tree_class, robot_digest
+from . import metrics
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
-from .errors import ConfigError
-from .gains import Gains
-from .program_cache import CachedProgram, program_jit, register_tree_class, robot_digest
-from .robot import Robot
 from .sim import ee_wrench_to_xfrc
-from .target import Target
 
 Remat = Literal["none", "step", "window"]
 REMAT_MODES: tuple[str, ...] = ("none", "step", "window")
@@ -463,7 +466,7 @@ def episode_mesh(devices=None) -> Mesh | None:
 def replicate(tree, mesh: Mesh | None):
     """``tree`` (e.g. gains, θ) on every device of ``mesh``: one placement whatever device the
     caller's arrays are on, so a program is compiled (and cached) once for it. With several
-    processes, global arrays (:func:`nsi_jax.distributed.replicate`); no mesh: as it is."""
+    processes, global arrays (:func:`nsi_jax.runtime.distributed.replicate`); no mesh: as it is."""
     if mesh is None:
         return tree
     if jax.process_count() > 1:
@@ -527,11 +530,12 @@ def simulate(
         saturation and rate limit). chunk_size: episodes per compiled call (memory bound);
         rounded up to a multiple of the device count. decimate: envelope sample period [steps].
       devices: devices to shard over (default all: with several processes
-        (:mod:`nsi_jax.distributed`), every process's; each process then samples the episodes
+        (:mod:`nsi_jax.runtime.distributed`), every process's; each process then samples the
+        episodes
         of its own devices and gets every episode's results back). progress: callback(done,
         total).
-      program_dir: folder of serialized programs (:mod:`nsi_jax.program_cache`); "auto" uses
-        the one :func:`nsi_jax.cache.enable` turned on (none by default); None traces here.
+      program_dir: folder of serialized programs (:mod:`nsi_jax.runtime.program_cache`); "auto" uses
+        the one :func:`nsi_jax.runtime.cache.enable` turned on (none by default); None traces here.
     """
     if n_episodes < 1:
         raise ConfigError(f"episodes: must be >= 1, got {n_episodes}")
@@ -543,7 +547,7 @@ def simulate(
     if program_dir == "auto":
         program_dir = cache.program_dir()
     # several processes: each loads (or traces) and compiles the programs at its own pace,
-    # then they run together (nsi_jax.distributed.run_together)
+    # then they run together (nsi_jax.runtime.distributed.run_together)
     multi = jax.process_count() > 1
     program_dir = None if program_dir is None else Path(program_dir)
     fn = batch_program(robot, spec, config, decimate, program_dir)

@@ -45,7 +45,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, DistributedError
+from ..errors import ConfigError, DistributedError
 
 DEFAULT_TIMEOUT_S = 60.0
 # a process silent this long is dead for JAX's coordination service, which then stops every
@@ -571,7 +571,7 @@ def jax_index() -> int:
 
 def run_together(jitted: Callable, *args) -> Any:
     """``jitted(*args)`` on every process at the same moment: compiled (or loaded from the
-    persistent cache; a :class:`nsi_jax.program_cache.CachedProgram` from its folder) here
+    persistent cache; a :class:`nsi_jax.runtime.program_cache.CachedProgram` from its folder) here
     first, at this process's own pace, then a :func:`barrier`, then run. Programs with
     collectives (a reduction over the episodes of every process) then start together, so the
     first one never meets Gloo's 30 s rendezvous time-out while another process is still

@@ -9,7 +9,7 @@ does not help). These unrolled versions are elementwise code under ``vmap`` — 
 no hang — and for 6×6/7×7 matrices they are as fast or faster.
 
 Everything takes one matrix (batch with ``vmap``) and is differentiable by plain autodiff. (The
-matrix square root, :func:`nsi_jax.sqrtm.spd_sqrtm`, is a Newton–Schulz iteration on
+matrix square root, :func:`nsi_jax.law.sqrtm.spd_sqrtm`, is a Newton–Schulz iteration on
 :func:`matmul`: no eigendecomposition is needed anywhere in the hot path.)
 
 Entries and rows are read through one ``lax.split`` per matrix (:func:`_entries`), not by
@@ -17,7 +17,7 @@ indexing: reverse mode transposes a split into one concatenate, but each ``A[i, 
 zero-padded copy of the whole matrix that is then summed (k² of them per Cholesky factor).
 Measured at batch 1024 (float32, 7×7, reverse mode, per matrix): ``F⁻¹ K F⁻ᵀ`` from
 ``F = cholesky(M)`` 38.8 -> 3.3 µs, the whole inertia-aware damping 61 -> 18 µs (with the
-square root's own derivative, :mod:`nsi_jax.sqrtm`); values agree to rounding (XLA fuses
+square root's own derivative, :mod:`nsi_jax.law.sqrtm`); values agree to rounding (XLA fuses
 the two forms differently: the tuning loss moved by 1.8e-7 relative in float32).
 """
 

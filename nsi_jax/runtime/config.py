@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import yaml
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 # libyaml's parser where PyYAML has it (its wheels do): the same documents and the same
 # errors as the pure-Python SafeLoader, about ten times faster on a gains file

@@ -85,7 +85,7 @@ def _source_digest_now() -> str:
     """sha256 of nsi_jax's Python source files (names and contents), except those that no
     traced program runs: the command line (``cli/``), the benchmarks (``benchmarks/``) and the
     reports (``report.py``)."""
-    pkg = Path(__file__).resolve().parent
+    pkg = Path(__file__).resolve().parents[1]  # nsi_jax/
     return package_digest(pkg, skip_names=("report.py",), skip_dirs=("cli", "benchmarks"))
 
 
@@ -111,7 +111,7 @@ def environment() -> dict[str, Any]:
 @functools.lru_cache(maxsize=1)
 def _static_environment() -> dict[str, Any]:
     """What cannot change within a process (looked up once, not at every call)."""
-    from . import __version__
+    from .. import __version__
 
     devices = jax.devices()
     return {
@@ -336,7 +336,8 @@ class CachedProgram:
         """The program for arguments shaped and placed like ``args``, loaded (or traced and
         written) and compiled now, as ``run(args)``: with several processes each compiles at
         its own pace before a barrier, and all then run together
-        (:func:`nsi_jax.distributed.run_together`). Without a folder: ``fn`` compiled here."""
+        (:func:`nsi_jax.runtime.distributed.run_together`). Without a folder: ``fn`` compiled
+        here."""
         if self.directory is None:
             self.last_source = "traced"
             if not is_multiprocess():

@@ -31,7 +31,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from .errors import RobotFileNotFoundError, RobotModelError
+from ..errors import RobotFileNotFoundError, RobotModelError
 
 TASK_DIM = 6
 EE_SITE = "nsi_jax_ee"
@@ -121,7 +121,7 @@ class LoadReport:
 @dataclasses.dataclass(frozen=True)
 class Plant:
     """Result of :func:`build_plant`: the compiled plant, the compiled original and the report
-    (without the limit and q0 fields, which :func:`nsi_jax.robot.load_robot` fills)."""
+    (without the limit and q0 fields, which :func:`nsi_jax.plant.robot.load_robot` fills)."""
 
     model: mujoco.MjModel
     original: mujoco.MjModel

@@ -4,7 +4,8 @@ A :class:`Robot` is static (never traced): the compiled ``mujoco.MjModel``, its 
 the end-effector site, joint limits, the nominal posture ``q0`` and the gain bounds a robot-side
 controller accepts. Built-in robots live in ``assets/<name>/robot.yaml`` (shipped in the wheel as
 ``nsi_jax.assets``); any MJCF file, or a folder holding a ``robot.yaml``, works too. The plant is
-built from the file by :mod:`nsi_jax.robot_plant` (arm chain only, the model's actuators deleted,
+built from the file by :mod:`nsi_jax.plant.robot_plant` (arm chain only, the model's actuators
+deleted,
 other joints held, contacts off); ``Robot.report`` records what was done.
 """
 
@@ -22,9 +23,9 @@ import mujoco
 import numpy as np
 import yaml
 
+from ..errors import RobotFileNotFoundError, RobotModelError
+from ..runtime.config import safe_load
 from ._mjx import mjx
-from .config import safe_load
-from .errors import RobotFileNotFoundError, RobotModelError
 from .robot_plant import LoadReport, Plant, build_plant, manipulability
 
 TASK_DIM = 6
@@ -64,7 +65,7 @@ def assets_dir() -> Path:
             return p
     except (ModuleNotFoundError, TypeError):
         pass
-    return Path(__file__).resolve().parent.parent / "assets"
+    return Path(__file__).resolve().parents[2] / "assets"
 
 
 def builtin_robots() -> tuple[str, ...]:
@@ -90,7 +91,7 @@ class Robot:
       gain_bounds: robot-side gain bounds, ``{key: (low, high)}``.
       path: the MJCF file.
       metadata: the raw ``robot.yaml`` mapping (empty for a bare MJCF).
-      report: :class:`~nsi_jax.robot_plant.LoadReport` of how the plant was built.
+      report: :class:`~nsi_jax.plant.robot_plant.LoadReport` of how the plant was built.
     """
 
     name: str
@@ -359,7 +360,7 @@ def load_robot(
 ) -> Robot:
     """Load a built-in robot by name (``"panda"``, ``"iiwa14"``) or a model by path.
 
-    Any MJCF arm loads (see :mod:`nsi_jax.robot_plant`): the plant (``Robot.mj_model``) is the
+    Any MJCF arm loads (see :mod:`nsi_jax.plant.robot_plant`): the plant (``Robot.mj_model``) is the
     chain from the base to the end-effector, driven only by the impedance law; the model's own
     actuators are deleted, joints off the chain (fingers) are welded at their keyframe
     ``home`` (or ``qpos0``) position, contacts are off. ``Robot.report`` says what was done.

@@ -6,7 +6,7 @@ stiffness [Nm/rad] per joint (N/m for slide joints). Damping is either absolute
 ([N s/m], [Nm s/rad]) or a damping ratio ξ (dimensionless), by the static ``*_damping`` mode:
 
 * ``"inertia"``: ξ relative to the actual inertia (double diagonalization,
-  :mod:`nsi_jax.damping`), per step;
+  :mod:`nsi_jax.law.damping`), per step;
   task space with Λ = (J M⁻¹ Jᵀ)⁻¹, null space with the joint inertia M.
 * ``"unit_mass"``: ``D = 2 ξ √K`` per axis (the Franka examples' convention).
 * ``"absolute"``: ``D_*`` holds the damping matrix itself.
@@ -22,11 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ConfigError
-from .program_cache import register_tree_class
+from ..errors import ConfigError
+from ..runtime.program_cache import register_tree_class
 
 if TYPE_CHECKING:
-    from .robot import Robot
+    from ..plant.robot import Robot
 
 DAMPING_MODES = ("inertia", "unit_mass", "absolute")
 
