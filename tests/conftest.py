@@ -6,7 +6,10 @@ in ``.jax_cache/`` (git-ignored) so a second run of the suite compiles far less.
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import os
+import time
 from pathlib import Path
 
 # One CPU device per test process (set before nsi_jax is imported, which would otherwise ask
@@ -14,6 +17,20 @@ from pathlib import Path
 # subprocesses load the programs these workers compile (same device count, same keys). The
 # tests of the one-device-per-core default and of several devices set their own count.
 os.environ.setdefault("NSI_JAX_CPU_DEVICES", "1")
+
+# The suite compiles several hundred programs and runs each for a few hundred steps at most:
+# compile time is nearly all of its CPU time, and most of a large program's compile is LLVM
+# optimising the generated code. At LLVM level 0 (XLA's HLO passes, fusion included, still run
+# as shipped) test_engine.py took 56 s of CPU instead of 97 s (same machine, cold caches). The
+# numbers tested are the same programs' up to float32 rounding; the command-line subprocesses
+# and notebook kernels inherit the flag, so what they load from the suite's caches matches.
+# NSI_JAX_TEST_XLA_OPT=default runs the suite at XLA's default level instead.
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("NSI_JAX_TEST_XLA_OPT") == "default"
+    or "--xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", "")  # set: kept
+    else f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+)
 
 import jax
 import mujoco
@@ -23,12 +40,17 @@ import pytest
 import nsi_jax
 
 ROOT = Path(__file__).resolve().parent.parent
+
+#: the suite's own XLA flag (above), for subprocesses that set XLA_FLAGS themselves
+TEST_XLA_FLAGS = " ".join(
+    f for f in os.environ["XLA_FLAGS"].split() if f.startswith("--xla_backend_optimization")
+)
 FIXTURES = Path(__file__).resolve().parent / "assets"
 
 # The suite's XLA executables go where nsi_jax.runtime.cache puts them for
-# NSI_JAX_CACHE_DIR=CACHE_ROOT
-# (the subprocess tests and the notebook kernels): a program compiled in this process is then
-# loaded, not compiled again, by every command-line test and notebook that runs it.
+# NSI_JAX_CACHE_DIR=CACHE_ROOT (the subprocess tests and the notebook kernels): a program
+# compiled in this process is then loaded, not compiled again, by every command-line test and
+# notebook that runs it.
 CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
 jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT / "xla"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -46,6 +68,54 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "heavy" in item.keywords:
             item.add_marker(skip)
+
+
+RSS_LOG_ENV = "NSI_JAX_TEST_RSS_LOG"  # a file: one line per test file (worker, RSS, peak)
+
+
+def _rss_kib() -> tuple[int, int]:
+    """(resident, peak resident) of this process in KiB, from /proc (0, 0 where there is none)."""
+    try:
+        fields = dict(
+            line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines()
+        )
+        return int(fields["VmRSS"].split()[0]), int(fields["VmHWM"].split()[0])
+    except (OSError, KeyError, ValueError):
+        return 0, 0
+
+
+def _return_freed_memory() -> None:
+    """glibc keeps freed heap pages; give them back so the resident size falls (no-op elsewhere)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_programs_after_each_file(request):
+    """After each test file, drop the compiled programs it held (release_programs) and give the
+    memory back: with --dist loadfile a worker runs whole files, and a program another file
+    needs again loads from the suite's persistent XLA cache (CACHE_ROOT/xla) in about a second
+    instead of staying resident for the rest of the session. Without this a worker grows to
+    about 6-8 GB; $NSI_JAX_TEST_RSS_LOG=FILE logs each file's resident size before and after."""
+    yield
+    from nsi_jax.runtime.jit import release_programs
+
+    before = _rss_kib()
+    release_programs()
+    gc.collect()
+    _return_freed_memory()
+    log = os.environ.get(RSS_LOG_ENV)
+    if log:
+        after = _rss_kib()
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(log, "a") as f:
+            f.write(
+                f"{time.time():.0f}\t{worker}\t{Path(request.node.path).name}\t"
+                f"rss_before_MiB={before[0] // 1024}\trss_after_MiB={after[0] // 1024}\t"
+                f"peak_MiB={after[1] // 1024}\n"
+            )
 
 
 # Every robot the general code paths must handle: built-ins plus r = 0 and r = 2 fixtures.

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, TEST_XLA_FLAGS
 
 import nsi_jax
 from nsi_jax import ConfigError
@@ -163,7 +163,7 @@ def test_two_devices_equal_one(tmp_path, results):
     process's chunk-4 run; the child only compiles the sharded program)."""
     out = tmp_path / "sharded.npz"
     env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=2 {TEST_XLA_FLAGS}"
     code = _SHARDED.format(tests=str(ROOT / "tests"), out=str(out))
     p = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900

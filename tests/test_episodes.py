@@ -182,3 +182,20 @@ def test_payload_changes_the_model_as_sampled(panda):
     d3.qpos[:] = panda.q0
     mujoco.mj_forward(mj, d3)
     np.testing.assert_allclose(g_nom, d3.qfrc_bias, rtol=1e-4, atol=1e-4)
+
+
+def test_release_programs_forgets_what_the_builders_built(panda):
+    """The program builders cache per static configuration (the same object comes back) until
+    release_programs, after which the next call builds a new one (nothing is compiled here)."""
+    from nsi_jax.runtime.jit import release_programs
+    from nsi_jax.simulation import engine, episodes
+
+    spec = EpisodeSpec()
+    config = nsi_jax.ControllerConfig()
+    sampler = episodes.sampler(spec, panda)
+    batch = engine.compiled_batch(panda, spec, config, 1)
+    assert episodes.sampler(spec, panda) is sampler
+    assert engine.compiled_batch(panda, spec, config, 1) is batch
+    release_programs()
+    assert episodes.sampler(spec, panda) is not sampler
+    assert engine.compiled_batch(panda, spec, config, 1) is not batch

@@ -494,7 +494,8 @@ _SHARDED_PREFETCH = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import jax.monitoring as monitoring
-from nsi_jax import cache, engine, program_cache
+from nsi_jax.runtime import cache, program_cache
+from nsi_jax.simulation import engine
 from nsi_jax.runtime.program_cache import CachedProgram
 
 folder, mode = sys.argv[1], sys.argv[2]
@@ -552,7 +553,7 @@ def test_prefetch_of_a_program_sharded_over_two_devices(tmp_path):
 
 _EXIT_DURING_PREFETCH = """
 import atexit, sys, threading
-from nsi_jax import program_cache
+from nsi_jax.runtime import program_cache
 # registered before the prefetch, so it runs after program_cache's own exit hook (LIFO)
 atexit.register(lambda: print("alive at exit:", any(
     t.is_alive() for t in threading.enumerate()

@@ -24,7 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
-from conftest import CACHE_ROOT, ROOT, short_tuning_settings, short_tuning_spec
+from conftest import (
+    CACHE_ROOT,
+    ROOT,
+    TEST_XLA_FLAGS,
+    short_tuning_settings,
+    short_tuning_spec,
+)
 
 import nsi_jax
 from nsi_jax.simulation import engine
@@ -259,6 +265,37 @@ def test_tuner_lowers_the_loss_and_resumes_bit_exactly(tuner, theta0, tmp_path):
         assert resumed.best_step == full.best_step and resumed.best_loss == full.best_loss
 
 
+def test_first_step_computed_during_the_start_evaluation_equals_the_inline_step(
+    tuner, theta0, monkeypatch
+):
+    """Step 1's gradient runs on a background thread while the start gains are evaluated (the
+    gradient and episode programs compile at once); the θ after step 1 is bit-identical to
+    the update computed in line from tuner.gradient(θ0, 0), and a resumed run (step > 0)
+    computes its gradients in line."""
+    from tuning import tuner as tuner_module
+
+    started = []
+
+    class Counted(tuner_module._Background):
+        def __init__(self, fn, name):
+            started.append(name)
+            super().__init__(fn, name)
+
+    monkeypatch.setattr(tuner_module, "_Background", Counted)
+    one = Tuner(tuner.problem, dataclasses.replace(SETTINGS, steps=1, eval_every=1))
+    state = one.run(one.initial_state(theta0))
+    assert started == ["nsi_jax-first-step"] and state.step == 1
+    start = one.initial_state(theta0)
+    inline, _ = one._update(start.theta, start.opt_state, one.gradient(start.theta, 0).grad)
+    assert all(
+        np.array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree.leaves(inline), jax.tree.leaves(state.theta), strict=True)
+    )
+    two = Tuner(tuner.problem, dataclasses.replace(SETTINGS, steps=2, eval_every=1))
+    two.run(state)  # from step 1: no background step
+    assert started == ["nsi_jax-first-step"]
+
+
 _TWO_DEVICES = """
 import dataclasses, glob, sys
 import numpy as np
@@ -309,6 +346,7 @@ def test_tuner_on_two_devices_pads_an_odd_batch(tuner, theta0, batch, tmp_path):
     differs (rtol 1e-4 of max |g|)."""
     out, ckpt = tmp_path / "two.npz", tmp_path / CHECKPOINT
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS  # the suite's, without its device count
     env["NSI_JAX_CPU_DEVICES"] = "2"
     env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)
     code = _TWO_DEVICES.format(

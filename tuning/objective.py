@@ -44,6 +44,7 @@ from nsi_jax.errors import ConfigError
 from nsi_jax.law.controller import ControllerConfig
 from nsi_jax.plant.robot import Robot
 from nsi_jax.runtime.config import from_dict, to_dict
+from nsi_jax.runtime.jit import program_builder
 from nsi_jax.runtime.program_cache import program_jit, register_tree_class
 from nsi_jax.simulation import engine
 from nsi_jax.simulation.episodes import (
@@ -246,9 +247,8 @@ def _tree_all_finite(tree) -> jax.Array:
 
 
 #: Reverse mode checkpoints each control step while the carries it keeps (one per step and
-#: episode, :func:`nsi_jax.simulation.engine.carry_bytes`) fit in this many bytes, else each window
-#: of
-#: ``decimate`` steps (``decimate`` times less memory, each step evaluated once more).
+#: episode, :func:`nsi_jax.simulation.engine.carry_bytes`) fit in this many bytes, else each
+#: window of ``decimate`` steps (``decimate`` times less memory, each step evaluated once more).
 STEP_CARRIES_MAX_BYTES = 2**30
 
 
@@ -405,7 +405,7 @@ def heldout_loss(problem: Problem, metrics: EpisodeMetrics) -> tuple[float, Loss
     return float(value), jax.tree.map(np.asarray, terms)
 
 
-@functools.lru_cache(maxsize=8)
+@program_builder(maxsize=8)
 def _compiled_episode_grads(problem: Problem, mode: str):
     return program_jit(episode_grads_fn(problem, mode))
 
@@ -416,7 +416,7 @@ def compiled_episode_grads(problem: Problem, mode: str = "reverse"):
     return _compiled_episode_grads(problem.without_risk(), mode)
 
 
-@functools.lru_cache(maxsize=8)
+@program_builder(maxsize=8)
 def compiled_combine(risk: Risk):
     """The jitted :func:`combine` for one risk measure (tiny: a weighted sum over episodes)."""
     return jax.jit(functools.partial(combine, risk=risk))

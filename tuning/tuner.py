@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -214,6 +215,30 @@ def _short(x: Any) -> str:
 # -- the loop ------------------------------------------------------------------------------
 
 
+class _Background:
+    """``fn()`` running on a daemon thread; :meth:`result` waits for it (re-raising what it
+    raised). The tuner computes the first step's gradient this way while it evaluates the start
+    gains, so that the two programs (the gradient, the episode program) compile at the same time
+    on two cores instead of one after the other; the result is the same as computed in line."""
+
+    def __init__(self, fn: Callable[[], Any], name: str):
+        self._out: dict[str, Any] = {}
+        self._thread = threading.Thread(target=self._run, args=(fn,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Callable[[], Any]) -> None:
+        try:
+            self._out["value"] = fn()
+        except BaseException as e:  # handed to the caller of result()
+            self._out["error"] = e
+
+    def result(self) -> Any:
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
+
+
 class Tuner:
     """Programs and state of one tuning run (see the module docstring)."""
 
@@ -330,8 +355,12 @@ class Tuner:
         if self.multiprocess and not distributed.is_writer():
             checkpoint = None  # process 0 writes the checkpoints
         t_start = time.perf_counter() - state.wall_s
+        first: _Background | None = None
         try:
             if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
+                if not self.multiprocess and s.steps > 0:  # step 1's gradient meanwhile
+                    theta0 = state.theta
+                    first = _Background(lambda: self.gradient(theta0, 0), "nsi_jax-first-step")
                 loss, _ = self.evaluate(state.theta)
                 state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
                 state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
@@ -341,7 +370,8 @@ class Tuner:
                 k = state.step
                 distributed.doing(f"tune step {k + 1}/{s.steps}")
                 self._at = f"after step {k + 1}/{s.steps}"
-                out = self.gradient(state.theta, k)
+                out = first.result() if first is not None else self.gradient(state.theta, k)
+                first = None
                 loss = float(out.loss)
                 finite = bool(
                     np.isfinite(loss)

@@ -45,12 +45,12 @@ def program_hint(command: str, args: argparse.Namespace) -> dict:
 
 def warm_start(command: str, args: argparse.Namespace) -> dict | None:
     """Start loading, in background threads, the compiled programs that the last run of the
-    same command line used (:func:`nsi_jax.runtime.program_cache.prefetch`): they load while this
-    run
-    still imports, reads its robot and samples episodes. Each program's first call checks its
-    own key, so a stale hint costs some background work, never a wrong program. Call it after
-    :func:`setup_compilation_cache` (the background compiles read JAX's cache too). Returns the
-    hint to pass to :func:`remember_programs` at the end (None when the caches are off)."""
+    same command line used (:func:`nsi_jax.runtime.program_cache.prefetch`): they load while
+    this run still imports, reads its robot and samples episodes. Each program's first call
+    checks its own key, so a stale hint costs some background work, never a wrong program. Call
+    it after :func:`setup_compilation_cache` (the background compiles read JAX's cache too).
+    Returns the hint to pass to :func:`remember_programs` at the end (None when the caches are
+    off)."""
     from nsi_jax.runtime import cache, program_cache
 
     folder = cache.program_dir()

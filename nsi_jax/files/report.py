@@ -56,8 +56,8 @@ def _fmt(x: float | None) -> str:
 
 def summary_table(agg: Mapping[str, Any]) -> str:
     """Aligned text table (metric, unit, mean, p95, max) of
-    :func:`nsi_jax.simulation.metrics.aggregate`,
-    followed by the episode count, diverged count and settled fraction."""
+    :func:`nsi_jax.simulation.metrics.aggregate`, followed by the episode count, diverged count
+    and settled fraction."""
     rows = [("metric", "unit", "mean", "p95", "max")]
     for key, st in agg["metrics"].items():
         rows.append(

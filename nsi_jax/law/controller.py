@@ -68,10 +68,10 @@ class ControllerConfig:
       task_inertia_damping: λ in ``Λ = (J M⁻¹ Jᵀ + λ² I)⁻¹`` (feedforward and inertia-aware
         damping), keeps Λ finite at singular J; relative effect ~ λ²·|Λ| at regular postures.
       control_dt_s: control period for the rate limit [s]; None = the model timestep.
-      damping_update_steps: in a closed loop (``nsi_jax.simulation.sim.rollout``, the episode
-      engine,
-        or :func:`control` given the step index), the inertia-aware damping matrices are
-        recomputed every this many control steps and held in between (10 = 100 Hz at 1 kHz):
+      damping_update_steps: in a closed loop (``nsi_jax.simulation.sim.rollout``, the
+        episode engine, or :func:`control` given the step index), the inertia-aware damping
+        matrices are recomputed every this many control steps and held in between (10 = 100 Hz
+        at 1 kHz):
         they depend on the posture only, which moves little in 10 ms, and computing them (two
         matrix square roots) costs about one physics step. 1 = every step. Single calls
         without a step index (:func:`torque`, :func:`law`) always compute them fresh.

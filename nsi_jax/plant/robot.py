@@ -4,9 +4,8 @@ A :class:`Robot` is static (never traced): the compiled ``mujoco.MjModel``, its 
 the end-effector site, joint limits, the nominal posture ``q0`` and the gain bounds a robot-side
 controller accepts. Built-in robots live in ``assets/<name>/robot.yaml`` (shipped in the wheel as
 ``nsi_jax.assets``); any MJCF file, or a folder holding a ``robot.yaml``, works too. The plant is
-built from the file by :mod:`nsi_jax.plant.robot_plant` (arm chain only, the model's actuators
-deleted,
-other joints held, contacts off); ``Robot.report`` records what was done.
+built from the file by :mod:`nsi_jax.plant.robot_plant` (arm chain only, the model's
+actuators deleted, other joints held, contacts off); ``Robot.report`` records what was done.
 """
 
 from __future__ import annotations

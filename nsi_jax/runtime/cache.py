@@ -2,15 +2,13 @@
 
 ``<root>/xla``: JAX's persistent compilation cache (XLA executables, keyed by JAX from the
 program text, so a second run skips the XLA compile). ``<root>/programs``: serialized traced
-programs (:mod:`nsi_jax.runtime.program_cache`, keyed by everything the trace depends on, so a
-second
-run also skips the Python tracing). ``<root>`` is ``$NSI_JAX_CACHE_DIR`` if set, else
+programs (:mod:`nsi_jax.runtime.program_cache`, keyed by everything the trace depends on, so
+a second run also skips the Python tracing). ``<root>`` is ``$NSI_JAX_CACHE_DIR`` if set, else
 ``$XDG_CACHE_HOME/nsi_jax``, else ``~/.cache/nsi_jax``.
 
 The CLI calls :func:`enable` itself (``--no-cache`` turns it off); from Python, call
-``nsi_jax.runtime.cache.enable()`` once to get the same warm starts (best before the first compile;
-a
-later call still takes effect for what compiles after it).
+``nsi_jax.runtime.cache.enable()`` once to get the same warm starts (best before the first
+compile; a later call still takes effect for what compiles after it).
 Deleting the folder is always safe.
 
 Both parts decide what runs in this process (``xla/`` holds native code), so only their user

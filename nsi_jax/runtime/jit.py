@@ -1,20 +1,24 @@
 """How nsi_jax jits the programs it runs: :func:`program_jit` and its XLA options.
 
 A leaf module (it imports only jax): the episode, sampler and gradient programs are jitted
-with it, and :mod:`nsi_jax.runtime.program_cache` compiles their serialized copies with the same
-:data:`COMPILER_OPTIONS`.
+with it, and :mod:`nsi_jax.runtime.program_cache` compiles their serialized copies with the
+same :data:`COMPILER_OPTIONS`. The functions that build those programs cache them per static
+configuration (:func:`program_builder`); :func:`release_programs` forgets them all.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from typing import TypeVar
 
 import jax
 
+F = TypeVar("F", bound=Callable)
+
 # XLA options of every nsi_jax program; the jitted function (``program_jit``) and its
-# serialized copy (nsi_jax.runtime.program_cache) compile alike, so results do not depend on the
-# cache
-# folder.
+# serialized copy (nsi_jax.runtime.program_cache) compile alike, so results do not depend on
+# the cache folder.
 # XLA's while-loop-invariant code motion is off: it hoists loop-invariant work out of the time
 # scans, and once a per-episode invariant (the held pose, a push's parameters) meets MJX's
 # kinematics in the step, the hoisting leaves XLA fusing MJX's quaternion chains into many
@@ -28,8 +32,34 @@ COMPILER_OPTIONS: dict[str, str] = {"xla_disable_hlo_passes": "while-loop-invari
 
 def program_jit(fn: Callable) -> Callable:
     """``jax.jit`` with :data:`COMPILER_OPTIONS`: how nsi_jax jits the programs it runs
-    (a :class:`~nsi_jax.runtime.program_cache.CachedProgram` compiles its serialized copy with the
-    same
-    options and exports ``fn`` itself, so no other jit argument would reach the copy: none is
-    taken)."""
+    (a :class:`~nsi_jax.runtime.program_cache.CachedProgram` compiles its serialized copy with
+    the same options and exports ``fn`` itself, so no other jit argument would reach the copy:
+    none is taken)."""
     return jax.jit(fn, compiler_options=COMPILER_OPTIONS)
+
+
+_BUILDERS: list = []
+
+
+def program_builder(maxsize: int) -> Callable[[F], F]:
+    """``functools.lru_cache(maxsize)`` for a function that builds a compiled program from
+    static arguments (robot, spec, options), registered so that :func:`release_programs` can
+    forget what it built."""
+
+    def decorate(fn: F) -> F:
+        cached = functools.lru_cache(maxsize=maxsize)(fn)
+        _BUILDERS.append(cached)
+        return cached  # type: ignore[return-value]
+
+    return decorate
+
+
+def release_programs() -> None:
+    """Forget every program this process compiled (the builders' caches and jax's own), so
+    that their memory can be given back. A program needed again is rebuilt, from the
+    persistent caches where they are on (:func:`nsi_jax.runtime.cache.enable`): a long
+    notebook or test session that moves from one robot or scenario to the next stays at the
+    size of what it runs now."""
+    for builder in _BUILDERS:
+        builder.cache_clear()
+    jax.clear_caches()

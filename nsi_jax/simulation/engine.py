@@ -42,6 +42,7 @@ from ..plant.dynamics import coriolis_times, gravity_torque, terms
 from ..plant.robot import Robot
 from ..plant.target import Target
 from ..runtime import cache, distributed
+from ..runtime.jit import program_builder
 from ..runtime.program_cache import CachedProgram, program_jit, register_tree_class, robot_digest
 from . import metrics
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
@@ -424,13 +425,13 @@ def carry_bytes(robot: Robot, spec: EpisodeSpec) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry)))
 
 
-@functools.lru_cache(maxsize=16)
+@program_builder(maxsize=16)
 def compiled_batch(robot: Robot, spec: EpisodeSpec, config: ControllerConfig, decimate: int):
     """``jit(vmap(episode))`` taking (gains, episodes); cached per static configuration."""
     return program_jit(jax.vmap(episode_fn(robot, spec, config, decimate), in_axes=(None, 0)))
 
 
-@functools.lru_cache(maxsize=16)
+@program_builder(maxsize=16)
 def batch_program(
     robot: Robot,
     spec: EpisodeSpec,
@@ -450,7 +451,7 @@ def batch_program(
     return CachedProgram(fn, f"episodes-{robot.name}", key_parts, directory)
 
 
-@functools.lru_cache(maxsize=16)
+@program_builder(maxsize=16)
 def sample_program(robot: Robot, spec: EpisodeSpec, directory: Path | None) -> CachedProgram:
     """The episode sampler ``(key, indices) -> Episodes`` through the program cache."""
     key_parts = {"robot": robot_digest(robot), "spec": spec.to_dict()}
@@ -531,8 +532,7 @@ def simulate(
         rounded up to a multiple of the device count. decimate: envelope sample period [steps].
       devices: devices to shard over (default all: with several processes
         (:mod:`nsi_jax.runtime.distributed`), every process's; each process then samples the
-        episodes
-        of its own devices and gets every episode's results back). progress: callback(done,
+        episodes of its own devices and gets every episode's results back). progress: callback(done,
         total).
       program_dir: folder of serialized programs (:mod:`nsi_jax.runtime.program_cache`); "auto" uses
         the one :func:`nsi_jax.runtime.cache.enable` turned on (none by default); None traces here.

@@ -8,7 +8,6 @@ Times in the spec are seconds; in :class:`Episodes` they are control-step counts
 from __future__ import annotations
 
 import dataclasses
-import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,7 +19,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..plant.robot import Robot
 from ..runtime.config import from_dict, load_yaml, to_dict
-from ..runtime.jit import program_jit
+from ..runtime.jit import program_builder, program_jit
 from ..runtime.program_cache import register_tree_class
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
@@ -343,7 +342,7 @@ def sample(key: jax.Array, spec: EpisodeSpec, robot: Robot, n: int, start: int =
     return sampler(spec, robot)(key, jnp.arange(start, start + n))
 
 
-@functools.lru_cache(maxsize=16)
+@program_builder(maxsize=16)
 def sampler(spec: EpisodeSpec, robot: Robot):
     """``jit((key, indices (B,)) -> Episodes)``: episode i drawn from ``fold_in(key, i)``."""
 
