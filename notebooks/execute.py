@@ -82,8 +82,7 @@ def _nsi_jax_shows_formatter():
                 "legend": [t.get_text() for t in legend.get_texts()] if legend else [],
                 "categories": axis_categories(ax.xaxis) + axis_categories(ax.yaxis),
             }})
-        suptitle = fig._suptitle.get_text() if fig._suptitle is not None else ""
-        return {{"figure": {{"suptitle": suptitle, "axes": axes}}}}
+        return {{"figure": {{"suptitle": fig.get_suptitle(), "axes": axes}}}}
 
     def image(img):
         import os
@@ -110,6 +109,9 @@ del _nsi_jax_shows_formatter
 _NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|\b(?:nan|inf)\b")
 
 
+_BRACKET_SPACE = re.compile(r"[\[(] | [\])]")
+
+
 def source_sha256(source: str) -> str:
     return hashlib.sha256(source.encode()).hexdigest()
 
@@ -117,13 +119,14 @@ def source_sha256(source: str) -> str:
 def without_numbers(text: str, out_dir: str) -> str:
     """``text`` with the output folder as ``$OUT`` and the repository as ``$REPO`` (both differ
     between the test and this script, and between checkouts), every number as ``#``,
-    whitespace single."""
+    whitespace single and none inside brackets."""
     folders = {str(HERE.parent): "$REPO"}
     if out_dir:
         folders.update({out_dir: "$OUT", str((HERE / out_dir).resolve()): "$OUT"})  # cwd: HERE
     for path in sorted(folders, key=len, reverse=True):
         text = text.replace(path, folders[path])
-    return " ".join(_NUMBER.sub("#", text).split())
+    text = " ".join(_NUMBER.sub("#", text).split())
+    return _BRACKET_SPACE.sub(lambda m: m.group(0).strip(), text)  # numpy's "[ #  # ]" padding
 
 
 def text_lines(text: str, out_dir: str) -> list[str]:
@@ -135,6 +138,17 @@ def text_lines(text: str, out_dir: str) -> list[str]:
         if line and (not lines or lines[-1] != line):
             lines.append(line)
     return lines
+
+
+def _strings_without_numbers(record, out_dir: str):
+    """A figure's record with :func:`without_numbers` applied to every text in it."""
+    if isinstance(record, str):
+        return without_numbers(record, out_dir)
+    if isinstance(record, dict):
+        return {k: _strings_without_numbers(v, out_dir) for k, v in record.items()}
+    if isinstance(record, list):
+        return [_strings_without_numbers(v, out_dir) for v in record]
+    return record
 
 
 def cell_shows(cell, out_dir: str) -> list:
@@ -157,7 +171,7 @@ def cell_shows(cell, out_dir: str) -> list:
         flush()
         data = out.get("data", {})
         if SHOWS_MIME in data:
-            shows.append(data[SHOWS_MIME])
+            shows.append(_strings_without_numbers(data[SHOWS_MIME], out_dir))
         elif "text/plain" in data:
             shows.append({"text": text_lines(data["text/plain"], out_dir)})
         elif kind == "error":

@@ -1,87 +1,211 @@
-"""The notebooks in ``notebooks/`` run top to bottom and show their figures.
+"""The notebooks in ``notebooks/`` are stored executed, and what they show is current.
 
-Each notebook is executed in a fresh Jupyter kernel (nbclient) at the small size
+``python notebooks/execute.py`` runs each notebook at its full size and stores its outputs, with
+a record per code cell (``metadata["nsi_jax"]``): the hash of the source the outputs came from,
+and what the outputs show without their numbers (printed lines with numbers as ``#``; each
+figure's titles, axis labels, legend entries, category labels; each image's name).
+
+Here each notebook is executed in a fresh Jupyter kernel (nbclient) at the small size
 (``NSI_JAX_NOTEBOOK_SMALL=1``: short horizons, few episodes and steps), with the compilation
-caches in the test cache folder (``NSI_JAX_CACHE_DIR``). At that size 02 and 03 use the short
-scenario and sizes of ``tests/test_tuning.py`` and ``tests/test_check.py`` (0.1 s, batch 4, 4
-held out), so the episode and gradient programs they have in common are compiled once per
-suite (the suite's XLA executables and serialized programs live where the kernels look:
-``CACHE_ROOT``); the cost is compiling the others (franka_ros2's law, the 04 arm, the 01
-rollouts). Mean and CVaR tuning in 02 share one gradient program.
+caches in the test cache folder (``NSI_JAX_CACHE_DIR``), and what it shows is compared with the
+stored record: an edited title, label, legend, printed header or row label, a changed number of
+columns or of figures fails, numbers (which differ between the sizes and between runs) do not.
 A cell that raises fails the test; every cell that shows a figure must hold an image output.
-The committed notebooks must carry no outputs.
+
+At the small size 02 and 03 use the short scenario and sizes of ``tests/test_tuning.py`` and
+``tests/test_check.py`` (0.1 s, batch 4, 4 held out), so the episode and gradient programs they
+have in common are compiled once per suite (the suite's XLA executables and serialized programs
+live where the kernels look: ``CACHE_ROOT``). Mean and CVaR tuning in 02 share one program.
 """
 
 from __future__ import annotations
 
-import os
-import sys
+import difflib
+import importlib.util
+import json
 import time
-from pathlib import Path
+from datetime import datetime
 
 import nbformat
 import pytest
 from conftest import CACHE_ROOT, ROOT
-from nbclient import NotebookClient
 
 NOTEBOOKS_DIR = ROOT / "notebooks"
-EXPECTED = (
-    "01_quickstart.ipynb",
-    "02_tune_gains.ipynb",
-    "03_gains_for_the_robot.ipynb",
-    "04_your_own_arm.ipynb",
-)
+_spec = importlib.util.spec_from_file_location("nb_execute", NOTEBOOKS_DIR / "execute.py")
+execute = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(execute)
 
 CELL_TIMEOUT_S = 900  # one cell compiling a gradient program cold on a loaded 2-core machine
 SHOWS_FIGURE = ("plt.show()", "display(")
+MAX_NOTEBOOK_KB = 400  # stored with outputs: a few figures at execute.DPI, palette PNGs
 
 
-def _kernel_env(out_dir: Path) -> dict[str, str]:
-    env = dict(os.environ)
-    env.pop("MPLBACKEND", None)  # the kernel's inline backend turns figures into image outputs
-    env["NSI_JAX_NOTEBOOK_SMALL"] = "1"
-    env["NSI_JAX_CACHE_DIR"] = str(CACHE_ROOT)
-    env["NSI_JAX_NOTEBOOK_OUT"] = str(out_dir)
-    # the kernelspec runs "python": the one of this environment (where nsi_jax is installed)
-    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
-    return env
+def _rerun(name: str) -> str:
+    return f"re-run `{execute.COMMAND} {name}` and commit the notebook"
+
+
+def _code_cells(nb):
+    return [(i, c) for i, c in enumerate(nb.cells) if c.cell_type == "code"]
+
+
+def _head(cell) -> str:
+    return (cell.source.splitlines() or [""])[0][:60]
 
 
 def _images(cell) -> int:
     return sum("image/png" in out.get("data", {}) for out in cell.get("outputs", []))
 
 
-def test_all_notebooks_present_and_stripped():
-    """The four notebooks exist, and git holds them without outputs or execution counts."""
+def _stale_sources(nb) -> list[str]:
+    """Code cells whose source is not the one their stored outputs came from."""
+    stale = []
+    for i, c in _code_cells(nb):
+        record = c.metadata.get(execute.KEY, {})
+        if record.get("source_sha256") != execute.source_sha256(c.source):
+            stale.append(f"cell {i} ({_head(c)!r})")
+    return stale
+
+
+def _shows_diff(stored, fresh) -> list[str]:
+    """Cell by cell, what the stored outputs show and a fresh run does not (a unified diff)."""
+    out = []
+    for (i, s), (_, f) in zip(_code_cells(stored), _code_cells(fresh), strict=True):
+        a, b = s.metadata[execute.KEY]["shows"], f.metadata[execute.KEY]["shows"]
+        if a != b:
+            lines = difflib.unified_diff(
+                json.dumps(a, indent=1).splitlines(),
+                json.dumps(b, indent=1).splitlines(),
+                "stored",
+                "this run",
+                lineterm="",
+                n=1,
+            )
+            out.append(f"cell {i} ({_head(s)!r}):\n" + "\n".join(lines))
+    return out
+
+
+def _slowest_cells(nb, k: int = 3) -> str:
+    def seconds(c) -> float:
+        t = c.metadata.get("execution", {})
+        a, b = t.get("iopub.execute_input"), t.get("shell.execute_reply")
+        if not (a and b):
+            return 0.0
+        return (datetime.fromisoformat(b) - datetime.fromisoformat(a)).total_seconds()
+
+    cells = sorted(_code_cells(nb), key=lambda ic: -seconds(ic[1]))[:k]
+    return ", ".join(f"[{i}] {seconds(c):.0f} s" for i, c in cells)
+
+
+def test_all_notebooks_present_executed_and_current():
+    """The four notebooks exist, are stored executed at their full size by the execute script,
+    every code cell's outputs come from its present source, and each file stays small."""
     found = sorted(p.name for p in NOTEBOOKS_DIR.glob("*.ipynb"))
-    assert found == sorted(EXPECTED)
-    for name in EXPECTED:
-        nb = nbformat.read(NOTEBOOKS_DIR / name, as_version=4)
+    assert found == sorted(execute.NOTEBOOKS)
+    for name in execute.NOTEBOOKS:
+        path = NOTEBOOKS_DIR / name
+        nb = nbformat.read(path, as_version=4)
         nbformat.validate(nb)
-        code = [c for c in nb.cells if c.cell_type == "code"]
-        assert code, name
-        for c in code:
-            assert not c.outputs and c.execution_count is None, f"{name}: outputs not stripped"
+        assert _code_cells(nb), name
+        meta = nb.metadata.get(execute.KEY)
+        assert meta == {"executed_by": execute.COMMAND, "small": False}, (
+            f"{name}: not stored executed at full size ({meta}); {_rerun(name)}"
+        )
+        unrun = [f"cell {i}" for i, c in _code_cells(nb) if c.execution_count is None]
+        assert not unrun, f"{name}: {unrun} hold no outputs; {_rerun(name)}"
+        stale = _stale_sources(nb)
+        assert not stale, f"{name}: outputs older than the source of {stale}; {_rerun(name)}"
+        kb = path.stat().st_size / 1024
+        assert kb < MAX_NOTEBOOK_KB, f"{name}: {kb:.0f} kB stored (figures too large?)"
 
 
-@pytest.mark.parametrize("name", EXPECTED)
-def test_notebook_runs_and_shows_figures(name, tmp_path, capsys):
-    nb = nbformat.read(NOTEBOOKS_DIR / name, as_version=4)
-    client = NotebookClient(
-        nb,
-        timeout=CELL_TIMEOUT_S,
-        kernel_name="python3",
-        resources={"metadata": {"path": str(NOTEBOOKS_DIR)}},  # cwd: the notebooks' folder
-    )
+def test_stale_source_is_caught():
+    """Editing a cell (a figure's title) without executing again is reported, with the fix."""
+    nb = nbformat.read(NOTEBOOKS_DIR / execute.NOTEBOOKS[0], as_version=4)
+    assert not _stale_sources(nb)
+    (i, cell), *_ = ((i, c) for i, c in _code_cells(nb) if "set_title(" in c.source)
+    cell.source = cell.source.replace("set_title(", "set_title('edited ' + ", 1)
+    assert _stale_sources(nb) == [f"cell {i} ({_head(cell)!r})"]
+
+
+@pytest.mark.parametrize("name", execute.NOTEBOOKS)
+def test_notebook_runs_and_shows_what_is_stored(name, tmp_path, capsys):
+    path = NOTEBOOKS_DIR / name
+    stored = nbformat.read(path, as_version=4)
+    stale = _stale_sources(stored)
+    assert not stale, f"{name}: outputs older than the source of {stale}; {_rerun(name)}"
     t0 = time.perf_counter()
-    client.execute(env=_kernel_env(tmp_path))  # raises CellExecutionError on any failing cell
+    # raises CellExecutionError on any failing cell
+    fresh = execute.execute(
+        path,
+        small=True,
+        out_dir=str(tmp_path),
+        cache_dir=str(CACHE_ROOT),
+        timeout_s=CELL_TIMEOUT_S,
+    )
     wall = time.perf_counter() - t0
-    code = [c for c in nb.cells if c.cell_type == "code"]
+    code = [c for _, c in _code_cells(fresh)]
     errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
     assert not errors, errors
     figure_cells = [c for c in code if any(s in c.source for s in SHOWS_FIGURE)]
     assert figure_cells, f"{name}: no cell shows a figure"
-    missing = [c.source.splitlines()[0] for c in figure_cells if _images(c) == 0]
+    missing = [_head(c) for c in figure_cells if _images(c) == 0]
     assert not missing, f"{name}: cells without an image output: {missing}"
+    diff = _shows_diff(stored, fresh)
+    assert not diff, (
+        f"{name}: the stored outputs show something else than the notebook shows now; "
+        f"{_rerun(name)}\n" + "\n".join(diff)
+    )
     with capsys.disabled():
-        print(f"\n{name}: {wall:.0f} s, {sum(map(_images, code))} images")
+        print(
+            f"\n{name}: {wall:.0f} s, {sum(map(_images, code))} images; "
+            f"slowest cells {_slowest_cells(fresh)}"
+        )
+
+
+def test_shows_keeps_labels_and_columns_not_numbers():
+    """What a cell shows: numbers (signed, decimal, exponent, nan) become '#', so the size and
+    the run do not matter; words glued to digits (link4, franka_ros2) and the count of columns
+    stay; a log whose length depends on the size counts once; the output folder reads $OUT;
+    stderr (warnings) is left out; figures' texts read the same way."""
+
+    def figure(title):
+        return {"figure": {"suptitle": title, "axes": [{"legend": ["K_null 10"]}]}}
+
+    def cell(*outputs):
+        return nbformat.v4.new_code_cell("x", outputs=list(outputs))
+
+    def stdout(text):
+        return nbformat.v4.new_output("stream", name="stdout", text=text)
+
+    def shows(steps, value, out_dir):
+        log = "".join(f"step {k}/{steps} loss {value * k:.3g}\n" for k in range(steps))
+        return execute.cell_shows(
+            cell(
+                stdout(f"link4 peak {value:.2f} mm -> {-value:.1e}, nan\n{log}"),
+                nbformat.v4.new_output("stream", name="stderr", text=f"warning {value}\n"),
+                stdout(f"wrote {out_dir}/tuned/gains.yaml  franka_ros2\n"),
+                nbformat.v4.new_output(
+                    "display_data", data={execute.SHOWS_MIME: figure(f"best {value} in 0.1 s")}
+                ),
+            ),
+            out_dir,
+        )
+
+    small, full = shows(2, 0.5, "/tmp/a"), shows(30, 123.25, "../runs/notebooks")
+    assert (
+        small
+        == full
+        == [
+            {
+                "stdout": [
+                    "link4 peak # mm -> #, #",
+                    "step #/# loss #",
+                    "wrote $OUT/tuned/gains.yaml franka_ros2",
+                ]
+            },
+            {"figure": {"suptitle": "best # in # s", "axes": [{"legend": ["K_null #"]}]}},
+        ]
+    )
+    # a column more, or a renamed row label, is a change
+    assert execute.text_lines("a 1 2", "") != execute.text_lines("a 1 2 3", "")
+    assert execute.text_lines("elbow 1", "") != execute.text_lines("hand 1", "")
