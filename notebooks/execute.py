@@ -14,7 +14,9 @@ Every code cell gets a record in its metadata (``metadata["nsi_jax"]``):
 * ``source_sha256``: the hash of the source its outputs came from;
 * ``shows``: what its outputs show, without the numbers: the printed lines with every number
   replaced by ``#``; each figure's titles, axis labels, legend entries and category labels;
-  each image's file name.
+  each image's file name; of a command's log (a ``display_data`` output whose metadata marks
+  it as ``COMMAND_OUTPUT``: timings, cache use, verdicts that depend on the numbers) only that
+  it is shown.
 
 ``tests/test_notebooks.py`` executes the notebooks at the small size (``NSI_JAX_NOTEBOOK_SMALL=1``)
 and compares their ``shows`` with the stored ones, so that an edit of a title, a label or a
@@ -51,6 +53,9 @@ OUT_DEFAULT = Path("..") / "runs" / "notebooks"  # relative to this folder (the 
 CELL_TIMEOUT_S = 1800  # one cell tuning at full size on a loaded 2-core machine
 SHOWS_MIME = "application/vnd.nsi-jax.shows+json"  # what a figure shows; moved to metadata
 KEY = "nsi_jax"
+# a display_data output with metadata {KEY: COMMAND_OUTPUT}: the log of a command the notebook
+# ran (timings, cache use, verdicts that depend on the numbers), recorded as shown, not read
+COMMAND_OUTPUT = "command output"
 
 # Run in the kernel before the notebook (not stored): figures at DPI, and every figure or image
 # displayed also gives a SHOWS_MIME summary of its texts beside its PNG.
@@ -106,10 +111,16 @@ _nsi_jax_shows_formatter()
 del _nsi_jax_shows_formatter
 """
 
-_NUMBER = re.compile(r"(?<![\w.])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|\b(?:nan|inf)\b")
+# a number: signed, decimal, exponent; nan, inf, and report tables' n/a (a missing value); not
+# the digits of a name (link4, franka_ros2) nor what follows an earlier "#" (0.1.0 -> #.0)
+_NUMBER = re.compile(
+    r"(?<![\w.#])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|\b(?:nan|inf|n/a)\b"
+)
 
 
 _BRACKET_SPACE = re.compile(r"[\[(] | [\])]")
+_NUMBER_RUN = re.compile(r"#(?: #)+")
+_PERCENT = re.compile(r"# ?%")
 
 
 def source_sha256(source: str) -> str:
@@ -118,15 +129,19 @@ def source_sha256(source: str) -> str:
 
 def without_numbers(text: str, out_dir: str) -> str:
     """``text`` with the output folder as ``$OUT`` and the repository as ``$REPO`` (both differ
-    between the test and this script, and between checkouts), every number as ``#``,
-    whitespace single and none inside brackets."""
+    between the test and this script, and between checkouts), every number (percentages too),
+    or run of numbers separated by spaces, as one ``#``, whitespace single and none inside
+    brackets."""
     folders = {str(HERE.parent): "$REPO"}
     if out_dir:
         folders.update({out_dir: "$OUT", str((HERE / out_dir).resolve()): "$OUT"})  # cwd: HERE
     for path in sorted(folders, key=len, reverse=True):
         text = text.replace(path, folders[path])
     text = " ".join(_NUMBER.sub("#", text).split())
-    return _BRACKET_SPACE.sub(lambda m: m.group(0).strip(), text)  # numpy's "[ #  # ]" padding
+    text = _BRACKET_SPACE.sub(lambda m: m.group(0).strip(), text)  # numpy's "[ #  # ]" padding
+    # a percentage is a number, and a run of numbers is one cell: a table's columns are its
+    # header's names (a cell left blank for some values, the change from 0, is no lost column)
+    return _NUMBER_RUN.sub("#", _PERCENT.sub("#", text))
 
 
 def text_lines(text: str, out_dir: str) -> list[str]:
@@ -170,7 +185,9 @@ def cell_shows(cell, out_dir: str) -> list:
             continue
         flush()
         data = out.get("data", {})
-        if SHOWS_MIME in data:
+        if out.get("metadata", {}).get(KEY) == COMMAND_OUTPUT:
+            shows.append({"command output": True})  # a command's log: that it is shown, only
+        elif SHOWS_MIME in data:
             shows.append(_strings_without_numbers(data[SHOWS_MIME], out_dir))
         elif "text/plain" in data:
             shows.append({"text": text_lines(data["text/plain"], out_dir)})

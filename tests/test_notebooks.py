@@ -23,6 +23,9 @@ from __future__ import annotations
 import difflib
 import importlib.util
 import json
+import os
+import resource
+import shutil
 import time
 from datetime import datetime
 
@@ -73,8 +76,8 @@ def _shows_diff(stored, fresh) -> list[str]:
         a, b = s.metadata[execute.KEY]["shows"], f.metadata[execute.KEY]["shows"]
         if a != b:
             lines = difflib.unified_diff(
-                json.dumps(a, indent=1).splitlines(),
-                json.dumps(b, indent=1).splitlines(),
+                json.dumps(a, indent=1, sort_keys=True).splitlines(),
+                json.dumps(b, indent=1, sort_keys=True).splitlines(),
                 "stored",
                 "this run",
                 lineterm="",
@@ -82,6 +85,14 @@ def _shows_diff(stored, fresh) -> list[str]:
             )
             out.append(f"cell {i} ({_head(s)!r}):\n" + "\n".join(lines))
     return out
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's finished children (a notebook's kernel, once shut down,
+    and the commands it ran): a cost that the load of a shared machine changes less than the
+    wall time."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _slowest_cells(nb, k: int = 3) -> str:
@@ -128,21 +139,26 @@ def test_stale_source_is_caught():
 
 
 @pytest.mark.parametrize("name", execute.NOTEBOOKS)
-def test_notebook_runs_and_shows_what_is_stored(name, tmp_path, capsys):
+def test_notebook_runs_and_shows_what_is_stored(name, capsys):
     path = NOTEBOOKS_DIR / name
     stored = nbformat.read(path, as_version=4)
     stale = _stale_sources(stored)
     assert not stale, f"{name}: outputs older than the source of {stale}; {_rerun(name)}"
-    t0 = time.perf_counter()
-    # raises CellExecutionError on any failing cell
-    fresh = execute.execute(
-        path,
-        small=True,
-        out_dir=str(tmp_path),
-        cache_dir=str(CACHE_ROOT),
-        timeout_s=CELL_TIMEOUT_S,
-    )
-    wall = time.perf_counter() - t0
+    # the files a notebook writes: as deep in the repository as execute.py's (relative paths
+    # that a command writes into them, robot.yaml's model path, read the same), one per process
+    out_dir = execute.OUT_DEFAULT.parent / f"notebook-test-{os.getpid()}"
+    t0, cpu0 = time.perf_counter(), _children_cpu_s()
+    try:  # raises CellExecutionError on any failing cell
+        fresh = execute.execute(
+            path,
+            small=True,
+            out_dir=str(out_dir),
+            cache_dir=str(CACHE_ROOT),
+            timeout_s=CELL_TIMEOUT_S,
+        )
+    finally:
+        shutil.rmtree(NOTEBOOKS_DIR / out_dir, ignore_errors=True)
+    wall, cpu = time.perf_counter() - t0, _children_cpu_s() - cpu0
     code = [c for _, c in _code_cells(fresh)]
     errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
     assert not errors, errors
@@ -157,16 +173,17 @@ def test_notebook_runs_and_shows_what_is_stored(name, tmp_path, capsys):
     )
     with capsys.disabled():
         print(
-            f"\n{name}: {wall:.0f} s, {sum(map(_images, code))} images; "
+            f"\n{name}: {wall:.0f} s, CPU {cpu:.0f} s, {sum(map(_images, code))} images; "
             f"slowest cells {_slowest_cells(fresh)}"
         )
 
 
-def test_shows_keeps_labels_and_columns_not_numbers():
-    """What a cell shows: numbers (signed, decimal, exponent, nan) become '#', so the size and
-    the run do not matter; words glued to digits (link4, franka_ros2) and the count of columns
-    stay; a log whose length depends on the size counts once; the output folder reads $OUT;
-    stderr (warnings) is left out; figures' texts read the same way."""
+def test_shows_keeps_labels_and_headers_not_numbers():
+    """What a cell shows: numbers (signed, decimal, exponent, nan, percentages; a run of them is
+    one) become '#', so the size and the run do not matter; words glued to digits (link4,
+    franka_ros2) and a table's header and row labels stay; a log whose length depends on the
+    size counts once; the output folder reads $OUT; stderr (warnings) is left out, and of a
+    command's log only that it is shown; figures' texts read the same way."""
 
     def figure(title):
         return {"figure": {"suptitle": title, "axes": [{"legend": ["K_null 10"]}]}}
@@ -191,6 +208,11 @@ def test_shows_keeps_labels_and_columns_not_numbers():
             out_dir,
         )
 
+    log = {"text/plain": "compiled in 3 s, margins ok"}
+    command = nbformat.v4.new_output(
+        "display_data", data=log, metadata={execute.KEY: execute.COMMAND_OUTPUT}
+    )
+    assert execute.cell_shows(cell(command), "") == [{"command output": True}]
     small, full = shows(2, 0.5, "/tmp/a"), shows(30, 123.25, "../runs/notebooks")
     assert (
         small
@@ -206,6 +228,12 @@ def test_shows_keeps_labels_and_columns_not_numbers():
             {"figure": {"suptitle": "best # in # s", "axes": [{"legend": ["K_null #"]}]}},
         ]
     )
-    # a column more, or a renamed row label, is a change
-    assert execute.text_lines("a 1 2", "") != execute.text_lines("a 1 2 3", "")
-    assert execute.text_lines("elbow 1", "") != execute.text_lines("hand 1", "")
+    # a table: a column more in the header, or a renamed row label, is a change; a cell that
+    # is blank for some values (report.table's change from 0) is not
+    lines = execute.text_lines
+    assert lines("name before after", "") != lines("name before after change", "")
+    assert lines("elbow 1.5", "") != lines("hand 1.5", "")
+    assert lines("diverged  0  0", "") == lines("diverged  1  2  +100 %", "")
+    assert lines("settling  s  n/a  n/a", "") == lines("settling  s  0.2  0.1  -50 %", "")
+    assert lines("nsi_jax 0.1.0", "") == lines(lines("nsi_jax 0.1.0", "")[0], "") == ["nsi_jax #.0"]
+    assert lines("g [ 0.  -1.77  0.  ]", "") == lines("g [-0.5  1.  2.25]", "") == ["g [#]"]
