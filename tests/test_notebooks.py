@@ -16,6 +16,8 @@ At the small size 02 and 03 use the short scenario and sizes of ``tests/test_tun
 ``tests/test_check.py`` (0.1 s, batch 4, 4 held out), so the episode and gradient programs they
 have in common are compiled once per suite (the suite's XLA executables and serialized programs
 live where the kernels look: ``CACHE_ROOT``). Mean and CVaR tuning in 02 share one program.
+03 and 04 run their ``nsi-jax`` commands in the kernel (``tuning.cli.main``): no interpreter
+and jax start per command, and what one command compiled stays loaded for the next.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import difflib
 import importlib.util
 import json
 import os
+import re
 import resource
 import shutil
 import time
@@ -39,7 +42,8 @@ execute = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(execute)
 
 CELL_TIMEOUT_S = 900  # one cell compiling a gradient program cold on a loaded 2-core machine
-SHOWS_FIGURE = ("plt.show()", "display(")
+# a cell that shows a figure: a top-level plt.show() or display(...) (not one inside a function)
+SHOWS_FIGURE = re.compile(r"^(?:plt\.show\(\)|display\()", re.MULTILINE)
 MAX_NOTEBOOK_KB = 400  # stored with outputs: a few figures at execute.DPI, palette PNGs
 
 
@@ -162,7 +166,7 @@ def test_notebook_runs_and_shows_what_is_stored(name, capsys):
     code = [c for _, c in _code_cells(fresh)]
     errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
     assert not errors, errors
-    figure_cells = [c for c in code if any(s in c.source for s in SHOWS_FIGURE)]
+    figure_cells = [c for c in code if SHOWS_FIGURE.search(c.source)]
     assert figure_cells, f"{name}: no cell shows a figure"
     missing = [_head(c) for c in figure_cells if _images(c) == 0]
     assert not missing, f"{name}: cells without an image output: {missing}"
