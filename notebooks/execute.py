@@ -14,9 +14,9 @@ Every code cell gets a record in its metadata (``metadata["nsi_jax"]``):
 * ``source_sha256``: the hash of the source its outputs came from;
 * ``shows``: what its outputs show, without the numbers: the printed lines with every number
   replaced by ``#``; each figure's titles, axis labels, legend entries and category labels;
-  each image's file name; of a command's log (a ``display_data`` output whose metadata marks
-  it as ``COMMAND_OUTPUT``: timings, cache use, verdicts that depend on the numbers) only that
-  it is shown.
+  each image's file name; of a command's log or a file it wrote (a ``display_data`` output
+  whose metadata marks it as ``COMMAND_OUTPUT``: timings, cache use, lines and verdicts that
+  depend on the numbers) only that it is shown.
 
 ``tests/test_notebooks.py`` executes the notebooks at the small size (``NSI_JAX_NOTEBOOK_SMALL=1``)
 and compares their ``shows`` with the stored ones, so that an edit of a title, a label or a
@@ -54,7 +54,8 @@ CELL_TIMEOUT_S = 1800  # one cell tuning at full size on a loaded 2-core machine
 SHOWS_MIME = "application/vnd.nsi-jax.shows+json"  # what a figure shows; moved to metadata
 KEY = "nsi_jax"
 # a display_data output with metadata {KEY: COMMAND_OUTPUT}: the log of a command the notebook
-# ran (timings, cache use, verdicts that depend on the numbers), recorded as shown, not read
+# ran, or a file it wrote (timings, cache use, lines and verdicts that depend on the numbers),
+# recorded as shown, not read
 COMMAND_OUTPUT = "command output"
 
 # Run in the kernel before the notebook (not stored): figures at DPI, and every figure or image

@@ -9,7 +9,9 @@ Here each notebook is executed in a fresh Jupyter kernel (nbclient) at the small
 (``NSI_JAX_NOTEBOOK_SMALL=1``: short horizons, few episodes and steps), with the compilation
 caches in the test cache folder (``NSI_JAX_CACHE_DIR``), and what it shows is compared with the
 stored record: an edited title, label, legend, printed header or row label, a changed number of
-columns or of figures fails, numbers (which differ between the sizes and between runs) do not.
+columns or of figures fails, numbers (which differ between the sizes and between runs) do not,
+nor what a command logs or a file it wrote holds where the notebook shows it as command output
+(03; 04's commands print the same lines at both sizes and are compared).
 A cell that raises fails the test; every cell that shows a figure must hold an image output.
 
 At the small size 02 and 03 use the short scenario and sizes of ``tests/test_tuning.py`` and
