@@ -343,13 +343,53 @@ class Tuner:
             wall_s=0.0,
         )
 
+    def _evaluate_start(self, state: TuneState) -> TuneState:
+        """The start point's held-out loss (the "before"), as best so far."""
+        loss, _ = self.evaluate(state.theta)
+        state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
+        state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
+        return state
+
+    def _step(self, state: TuneState, out: GradOutput, wall_s: float) -> tuple[TuneState, dict]:
+        """Step ``state.step + 1`` from its minibatch gradient ``out`` (skipped if non-finite),
+        with the held-out evaluation where one is due; returns the state and its history entry."""
+        s, k = self.settings, state.step
+        loss = float(out.loss)
+        finite = bool(
+            np.isfinite(loss)
+            and all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(out.grad))
+        )
+        theta, opt_state, skipped = state.theta, state.opt_state, state.skipped
+        if finite:
+            theta, opt_state = self._update(theta, opt_state, out.grad)
+        else:
+            skipped += 1
+        entry = {
+            "step": k + 1,
+            "loss": loss if np.isfinite(loss) else None,
+            "nonfinite_episodes": int(out.nonfinite_episodes),
+            "wall_s": wall_s,
+            "skipped": skipped,
+        }
+        state = state._replace(
+            theta=theta, opt_state=opt_state, step=k + 1, skipped=skipped, wall_s=wall_s
+        )
+        if (k + 1) % s.eval_every == 0 or k + 1 == s.steps:
+            h_loss, _ = self.evaluate(theta)
+            entry["heldout_loss"] = h_loss
+            if h_loss < state.best_loss:
+                state = state._replace(best_loss=h_loss, best_step=k + 1, best_theta=theta)
+        state.history.append(entry)
+        return state, entry
+
     def run(
         self,
         state: TuneState,
         checkpoint: Path | None = None,
         on_step: Callable[[TuneState, dict], None] | None = None,
     ) -> TuneState:
-        """Run from ``state`` to ``settings.steps``; returns the final state (best θ inside)."""
+        """Run from ``state`` to ``settings.steps``; returns the final state (best θ inside).
+        A checkpoint is written after the start evaluation and after every evaluated step."""
         s = self.settings
         fp = fingerprint(self.problem, s)
         if self.multiprocess and not distributed.is_writer():
@@ -361,9 +401,7 @@ class Tuner:
                 if not self.multiprocess and s.steps > 0:  # step 1's gradient meanwhile
                     theta0 = state.theta
                     first = _Background(lambda: self.gradient(theta0, 0), "nsi_jax-first-step")
-                loss, _ = self.evaluate(state.theta)
-                state = state._replace(best_loss=loss, best_step=0, best_theta=state.theta)
-                state.history.append({"step": 0, "heldout_loss": loss, "wall_s": 0.0})
+                state = self._evaluate_start(state)
                 if checkpoint is not None:
                     save_checkpoint(checkpoint, state, fp)
             while state.step < s.steps:
@@ -372,53 +410,27 @@ class Tuner:
                 self._at = f"after step {k + 1}/{s.steps}"
                 out = first.result() if first is not None else self.gradient(state.theta, k)
                 first = None
-                loss = float(out.loss)
-                finite = bool(
-                    np.isfinite(loss)
-                    and all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(out.grad))
-                )
-                theta, opt_state, skipped = state.theta, state.opt_state, state.skipped
-                if finite:
-                    theta, opt_state = self._update(theta, opt_state, out.grad)
-                else:
-                    skipped += 1
-                wall = time.perf_counter() - t_start
-                entry = {
-                    "step": k + 1,
-                    "loss": loss if np.isfinite(loss) else None,
-                    "nonfinite_episodes": int(out.nonfinite_episodes),
-                    "wall_s": wall,
-                    "skipped": skipped,
-                }
-                state = state._replace(
-                    theta=theta, opt_state=opt_state, step=k + 1, skipped=skipped, wall_s=wall
-                )
-                if (k + 1) % s.eval_every == 0 or k + 1 == s.steps:
-                    h_loss, _ = self.evaluate(theta)
-                    entry["heldout_loss"] = h_loss
-                    if h_loss < state.best_loss:
-                        state = state._replace(best_loss=h_loss, best_step=k + 1, best_theta=theta)
-                    state.history.append(entry)
-                    if checkpoint is not None:
-                        save_checkpoint(checkpoint, state, fp)
-                else:
-                    state.history.append(entry)
+                state, entry = self._step(state, out, time.perf_counter() - t_start)
+                if checkpoint is not None and "heldout_loss" in entry:
+                    save_checkpoint(checkpoint, state, fp)
                 if on_step is not None:
                     on_step(state, entry)
         except KeyboardInterrupt:
             if checkpoint is None:
                 raise
-            # before the start point's evaluation finished, the state is the initial one: its
-            # checkpoint resumes by evaluating the start point again
-            save_checkpoint(checkpoint, state, fp)
-            where = (
-                "before step 1 (evaluating the start gains on the held-out set)"
-                if state.best_step < 0
-                else f"after step {state.step} of {s.steps}"
-            )
-            raise TuneInterrupted(
-                f"interrupted {where}; checkpoint written to '{checkpoint}'",
-                checkpoint,
-                state.step,
-            ) from None
+            raise self._interrupted(state, checkpoint, fp) from None
         return state
+
+    def _interrupted(self, state: TuneState, checkpoint: Path, fp: dict) -> TuneInterrupted:
+        """Ctrl-C: the last finished step's checkpoint, and the error that says so. Before the
+        start point's evaluation finished, the state is the initial one: its checkpoint
+        resumes by evaluating the start point again."""
+        save_checkpoint(checkpoint, state, fp)
+        where = (
+            "before step 1 (evaluating the start gains on the held-out set)"
+            if state.best_step < 0
+            else f"after step {state.step} of {self.settings.steps}"
+        )
+        return TuneInterrupted(
+            f"interrupted {where}; checkpoint written to '{checkpoint}'", checkpoint, state.step
+        )
