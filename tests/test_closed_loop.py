@@ -15,6 +15,7 @@ import pytest
 
 import nsi_jax
 from nsi_jax.law import nullspace
+from nsi_jax.plant import physics
 from nsi_jax.plant.target import Target
 from nsi_jax.simulation import sim
 
@@ -50,7 +51,7 @@ def batched_rollout(config: nsi_jax.ControllerConfig):
         target_fn = _target_fn(p0, R_d, q_null, radius)
 
         def xfrc_fn(k, d):
-            return sim.ee_wrench_to_xfrc(robot, d, wrench)
+            return physics.ee_wrench_to_xfrc(robot, d, wrench)
 
         _, rec = sim.rollout(robot, gains, q_init, STEPS, target_fn, xfrc_fn, config)
         return rec

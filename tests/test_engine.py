@@ -17,7 +17,7 @@ from conftest import ROOT
 
 import nsi_jax
 from nsi_jax import ConfigError
-from nsi_jax.simulation import engine, metrics
+from nsi_jax.simulation import engine, loop, metrics
 from nsi_jax.simulation.episodes import EpisodeSpec
 
 # Short episodes (0.15 s) with strong pushes early on, so the metrics have something to show.
@@ -122,7 +122,7 @@ def test_bad_arguments(panda):
     with pytest.raises(ConfigError, match="chunk_size"):
         engine.simulate(panda, gains, SPEC, jax.random.key(0), 2, chunk_size=0)
     with pytest.raises(ConfigError, match="remat"):
-        engine.episode_fn(panda, SPEC, nsi_jax.ControllerConfig(), 10, remat=True)
+        loop.episode_fn(panda, SPEC, nsi_jax.ControllerConfig(), 10, remat=True)
 
 
 def test_carry_bytes_counts_the_carry(panda):
@@ -130,7 +130,7 @@ def test_carry_bytes_counts_the_carry(panda):
     qacc_warmstart, time; not the rest of MJX's data, which prepare() recomputes), the
     controller state, the torque delay line and the accumulators. Two more delay steps add two
     rows of n float32 torques to the delay line; one more push adds its accumulators."""
-    base = engine.carry_bytes(panda, SPEC)
+    base = loop.carry_bytes(panda, SPEC)
     d = panda.data_template
     state = sum(np.asarray(getattr(d, f)).nbytes for f in ("qpos", "qvel", "act", "time"))
     state += np.asarray(d.qacc_warmstart).nbytes
@@ -138,9 +138,9 @@ def test_carry_bytes_counts_the_carry(panda):
     assert state < base < full
     lo, hi = SPEC.sensing.delay_steps
     longer = SPEC.replace(sensing=dataclasses.replace(SPEC.sensing, delay_steps=(lo, hi + 2)))
-    assert engine.carry_bytes(panda, longer) - base == 2 * panda.n * 4
+    assert loop.carry_bytes(panda, longer) - base == 2 * panda.n * 4
     more = SPEC.replace(pushes=dataclasses.replace(SPEC.pushes, count=SPEC.pushes.count + 1))
-    assert engine.carry_bytes(panda, more) > base
+    assert loop.carry_bytes(panda, more) > base
 
 
 _SHARDED = textwrap.dedent(
@@ -201,7 +201,7 @@ def test_held_damping_changes_little(panda, results):
 
 
 def test_initial_carry_is_per_episode_and_unchanged():
-    """engine._per_episode returns its tree bit for bit, and under vmap every leaf (zero-size
+    """loop.per_episode returns its tree bit for bit, and under vmap every leaf (zero-size
     ones included: jnp.where would hand those back unbatched) carries the episode axis, so
     vmap's scan rule batches the episode loop once instead of again per newly batched leaf
     (the tracing cost it avoids is reported in the issue notes, not timed here)."""
@@ -213,7 +213,7 @@ def test_initial_carry_is_per_episode_and_unchanged():
         "nan": jnp.array([np.nan, np.inf], jnp.float32),
     }
     anchor = jnp.ones((3, 7), jnp.float32)
-    out = jax.jit(jax.vmap(lambda a: engine._per_episode(tree, a)))(anchor)
+    out = jax.jit(jax.vmap(lambda a: loop.per_episode(tree, a)))(anchor)
     for name, x in tree.items():
         got = np.asarray(out[name])
         assert got.shape == (3, *x.shape) and got.dtype == x.dtype, name
@@ -222,12 +222,12 @@ def test_initial_carry_is_per_episode_and_unchanged():
     for x in tree.values():
         # out_axes=None is refused for an output that carries the batch axis
         with pytest.raises(ValueError):
-            jax.vmap(lambda a, x=x: engine._per_episode(x, a), out_axes=None)(anchor)
+            jax.vmap(lambda a, x=x: loop.per_episode(x, a), out_axes=None)(anchor)
         jax.vmap(lambda a, x=x: x, out_axes=None)(anchor)  # the plain leaf is not batched
 
 
 def test_initial_carry_tangent_is_exactly_zero():
-    """With gains, engine._per_episode gives every floating leaf a tangent w.r.t. them (so
+    """With gains, loop.per_episode gives every floating leaf a tangent w.r.t. them (so
     jvp's scan rule sees the carry's tangents from the first step) that is exactly zero, and
     hands back an exactly zero cotangent even for a NaN or infinite one (a diverging episode
     must not leak into the gains' gradient through the initial carry)."""
@@ -236,7 +236,7 @@ def test_initial_carry_tangent_is_exactly_zero():
     anchor = jnp.ones(7, jnp.float32)
 
     def f(g):
-        return engine._per_episode(tree, anchor, g)["q"]
+        return loop.per_episode(tree, anchor, g)["q"]
 
     out, tangent = jax.jvp(f, (gains,), (jax.tree.map(jnp.ones_like, gains),))
     assert np.asarray(out).tobytes() == np.asarray(tree["q"]).tobytes()

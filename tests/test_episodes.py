@@ -12,8 +12,8 @@ import pytest
 
 import nsi_jax
 from nsi_jax import ConfigError
-from nsi_jax.simulation.engine import plant_model, push_xfrc
 from nsi_jax.simulation.episodes import EpisodeSpec, default_push_bodies, sample
+from nsi_jax.simulation.scenario import plant_model, push_xfrc
 
 SPEC = EpisodeSpec.from_dict(
     {

@@ -24,7 +24,7 @@ from conftest import suite_xla_cache
 import nsi_jax
 from nsi_jax.runtime import cache, program_cache
 from nsi_jax.runtime.program_cache import CachedProgram, ProgramCacheWarning
-from nsi_jax.simulation import engine
+from nsi_jax.simulation import engine, loop
 from nsi_jax.simulation.episodes import EpisodeSpec
 
 
@@ -288,7 +288,7 @@ def test_tree_structures_round_trip_as_plain_data(panda):
         Out(1, 2),
         EpisodeGrads(0, {"b": 1, "a": {"x": 2, "y": None}}, terms),
         (nsi_jax.Gains.default(panda), [1, (2,)], None),
-        engine.EpisodeOutput(nsi_jax.simulation.metrics.EpisodeMetrics(*range(17)), 0),
+        loop.EpisodeOutput(nsi_jax.simulation.metrics.EpisodeMetrics(*range(17)), 0),
     ]
     for tree in trees:
         treedef = jax.tree.structure(tree)
@@ -494,7 +494,8 @@ _SHARDED_PREFETCH = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import jax.monitoring as monitoring
-from nsi_jax import cache, engine, program_cache
+from nsi_jax import cache, program_cache
+from nsi_jax.simulation.layout import EpisodeLayout
 from nsi_jax.runtime.program_cache import CachedProgram
 
 folder, mode = sys.argv[1], sys.argv[2]
@@ -510,7 +511,7 @@ monitoring.register_event_listener(count)
 prog = CachedProgram(
     jax.jit(lambda w, x: jnp.tanh(x * w[0]) + x.sum(axis=1, keepdims=True)),
     "sharded", {"v": 1}, cache.program_dir())
-layout = engine.EpisodeLayout.over_devices(6)
+layout = EpisodeLayout.over_devices(6)
 x = layout.put(np.arange(24, dtype=np.float32).reshape(6, 4) / 10)
 w = jnp.asarray([0.5, 2.0], jnp.float32)  # replicated: committed to no device
 if mode == "prefetch":

@@ -27,7 +27,7 @@ import yaml
 from conftest import CACHE_ROOT, ROOT, short_tuning_settings, short_tuning_spec
 
 import nsi_jax
-from nsi_jax.simulation import engine
+from nsi_jax.simulation import engine, loop
 from nsi_jax.simulation.episodes import EpisodeSpec
 from tuning import objective as ob
 from tuning.params import Parameterization
@@ -180,7 +180,7 @@ def test_reverse_mode_checkpoints_steps_while_their_carries_fit(problem, monkeyp
     """Reverse mode keeps one carry per step ("step") up to ob.STEP_CARRIES_MAX_BYTES, one per
     window beyond it ("window"); the default budget takes the benchmark's 256 x 1000-step
     gradient by steps."""
-    stored = engine.carry_bytes(problem.robot, problem.spec) * problem.spec.timing.steps * B
+    stored = loop.carry_bytes(problem.robot, problem.spec) * problem.spec.timing.steps * B
     monkeypatch.setattr(ob, "STEP_CARRIES_MAX_BYTES", stored)
     assert ob.reverse_remat(problem, B) == "step"
     assert ob.reverse_remat(problem, B + 1) == "window"

@@ -45,7 +45,7 @@ from nsi_jax.law.controller import ControllerConfig
 from nsi_jax.plant.robot import Robot
 from nsi_jax.runtime.config import from_dict, to_dict
 from nsi_jax.runtime.program_cache import program_jit, register_tree_class
-from nsi_jax.simulation import engine
+from nsi_jax.simulation import loop
 from nsi_jax.simulation.episodes import (
     EpisodeSpec,
     PushSpec,
@@ -246,7 +246,7 @@ def _tree_all_finite(tree) -> jax.Array:
 
 
 #: Reverse mode checkpoints each control step while the carries it keeps (one per step and
-#: episode, :func:`nsi_jax.simulation.engine.carry_bytes`) fit in this many bytes, else each window
+#: episode, :func:`nsi_jax.simulation.loop.carry_bytes`) fit in this many bytes, else each window
 #: of
 #: ``decimate`` steps (``decimate`` times less memory, each step evaluated once more).
 STEP_CARRIES_MAX_BYTES = 2**30
@@ -255,7 +255,7 @@ STEP_CARRIES_MAX_BYTES = 2**30
 def reverse_remat(problem: Problem, episodes: int) -> str:
     """The checkpointing of a reverse-mode gradient over ``episodes`` episodes: "step" where
     its stored carries fit in :data:`STEP_CARRIES_MAX_BYTES`, else "window"."""
-    per_step = engine.carry_bytes(problem.robot, problem.spec)
+    per_step = loop.carry_bytes(problem.robot, problem.spec)
     stored = per_step * problem.spec.timing.steps * episodes
     return "step" if stored <= STEP_CARRIES_MAX_BYTES else "window"
 
@@ -286,12 +286,12 @@ def episode_grads_fn(problem: Problem, mode: str = "reverse") -> Callable:
         def reverse(theta: Theta, episodes) -> EpisodeGrads:
             count = jax.tree.leaves(episodes)[0].shape[0]
             remat = reverse_remat(p, count)
-            run = engine.episode_fn(p.robot, p.spec, p.config, p.decimate, remat=remat)
+            run = loop.episode_fn(p.robot, p.spec, p.config, p.decimate, remat=remat)
             return _per_copy_gradients(loss_of(run))(theta, episodes)
 
         return reverse
 
-    one = loss_of(engine.episode_fn(p.robot, p.spec, p.config, p.decimate))
+    one = loss_of(loop.episode_fn(p.robot, p.spec, p.config, p.decimate))
 
     def per_episode(theta, ep):
         return _jacfwd_with_aux(one, theta, ep)
@@ -384,7 +384,7 @@ def _jacfwd_with_aux(fn, theta, ep):
 def loss_fn(problem: Problem) -> Callable:
     """Forward only: ``(θ, episodes, valid) -> (aggregated loss, LossTerms (B,))``."""
     p = problem
-    run = jax.vmap(engine.episode_fn(p.robot, p.spec, p.config, p.decimate), in_axes=(None, 0))
+    run = jax.vmap(loop.episode_fn(p.robot, p.spec, p.config, p.decimate), in_axes=(None, 0))
 
     def f(theta, episodes, valid):
         out = run(p.param.to_gains(theta), episodes)

@@ -30,6 +30,7 @@ from nsi_jax.files.report import atomic_write
 from nsi_jax.runtime import cache, distributed
 from nsi_jax.runtime.program_cache import CachedProgram
 from nsi_jax.simulation import engine
+from nsi_jax.simulation.layout import EpisodeLayout, episode_mesh, replicate
 
 from . import adam as adam_lib
 from .objective import GradOutput, Problem, compiled_combine, compiled_episode_grads, heldout_loss
@@ -123,10 +124,10 @@ def place(tree):
     """Host or device values as the tuning programs take them: committed to the device;
     with several devices, replicated on every one (with several processes, jax.distributed,
     as global arrays), like the minibatch gradient that the sharded episodes give."""
-    mesh = engine.episode_mesh()
+    mesh = episode_mesh()
     if mesh is None:
         return jax.device_put(tree, jax.devices()[0])
-    return engine.replicate(tree, mesh)
+    return replicate(tree, mesh)
 
 
 # -- checkpoints ---------------------------------------------------------------------------
@@ -232,7 +233,7 @@ class Tuner:
                 f"{jax.process_count()} processes; use a multiple of {ndev}"
             )
         # one process: a batch that does not split over the devices is padded (and masked)
-        self.layout = engine.EpisodeLayout.over_devices(settings.batch)
+        self.layout = EpisodeLayout.over_devices(settings.batch)
         p = problem
         # the expensive program (per-episode gradients) does not depend on the risk measure:
         # one serialized entry serves mean and CVaR tuning; the risk weighting is a tiny

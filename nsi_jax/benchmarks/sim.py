@@ -51,6 +51,7 @@ from nsi_jax.plant._mjx import mjx
 from nsi_jax.plant.dynamics import gravity_torque, make_state
 from nsi_jax.simulation import engine
 from nsi_jax.simulation.episodes import EpisodeSpec, TimingSpec
+from nsi_jax.simulation.layout import EpisodeLayout
 
 
 def closed_loop_fn(robot, gains, batch: int, chunk: int, steps: int) -> Callable[[], object]:
@@ -83,7 +84,7 @@ def raw_physics_fn(robot, batch: int, steps: int) -> Callable[[], object]:
     f = jax.jit(jax.vmap(rollout))
     rng = np.random.default_rng(0)
     q = jnp.asarray(robot.q0 + 0.05 * rng.standard_normal((batch, robot.n)), robot.dtype)
-    layout = engine.EpisodeLayout.over_devices(batch)
+    layout = EpisodeLayout.over_devices(batch)
     if layout.padded == batch:  # (a) pads its chunk; (b) shards only a batch that splits
         q = layout.put(q)
     return lambda: f(q)

@@ -9,9 +9,15 @@ reusing those stages instead of running them twice. Same order of stages as ``mj
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
+import jax.numpy as jnp
 
 from ._mjx import mjx
+
+if TYPE_CHECKING:
+    from .robot import Robot
 
 
 def prepare(model: mjx.Model, data: mjx.Data) -> mjx.Data:
@@ -42,3 +48,30 @@ def finish(
     if integrator == mjx.IntegratorType.RK4:
         raise NotImplementedError("RK4 re-runs the controller-free forward; use implicitfast")
     return mjx.implicit(model, data)
+
+
+def advance(
+    model: mjx.Model,
+    data: mjx.Data,
+    tau: jax.Array,
+    xfrc_world: jax.Array | None = None,
+    substeps: int = 1,
+) -> mjx.Data:
+    """``substeps`` physics steps holding ``tau`` and ``xfrc_world`` (see :func:`finish`): the
+    plant's side of one control step. ``data`` must come from :func:`prepare`."""
+    data = finish(model, data, tau, xfrc_world)
+    for _ in range(substeps - 1):
+        data = finish(model, prepare(model, data), tau, xfrc_world)
+    return data
+
+
+def ee_wrench_to_xfrc(
+    robot: Robot, data: mjx.Data, wrench_world: jax.Array, body_id: int | None = None
+) -> jax.Array:
+    """(nbody, 6) ``xfrc_applied`` equal to a wrench [F (N), M (Nm)] acting at the end-effector
+    site (MuJoCo applies xfrc at the body COM, so the moment is shifted by (p_site − com) × F)."""
+    body = robot.ee_body_id if body_id is None else body_id
+    f, m = wrench_world[:3], wrench_world[3:]
+    lever = data.site_xpos[robot.ee_site_id] - data.xipos[body]
+    xfrc = jnp.zeros((robot.mj_model.nbody, 6), data.qpos.dtype)
+    return xfrc.at[body].set(jnp.concatenate([f, m + jnp.cross(lever, f)]))

@@ -5,4 +5,6 @@ Imports :mod:`nsi_jax.law`, :mod:`nsi_jax.plant`, :mod:`nsi_jax.runtime`.
 
 from .._lazy import submodules
 
-__getattr__, __dir__ = submodules(__name__, ("engine", "episodes", "metrics", "sim"))
+__getattr__, __dir__ = submodules(
+    __name__, ("engine", "episodes", "layout", "loop", "metrics", "scenario", "sim")
+)

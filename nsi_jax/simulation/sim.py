@@ -52,18 +52,6 @@ def default_record(robot: Robot, data: mjx.Data, target: Target, tau: jax.Array)
     )
 
 
-def ee_wrench_to_xfrc(
-    robot: Robot, data: mjx.Data, wrench_world: jax.Array, body_id: int | None = None
-) -> jax.Array:
-    """(nbody, 6) ``xfrc_applied`` equal to a wrench [F (N), M (Nm)] acting at the end-effector
-    site (MuJoCo applies xfrc at the body COM, so the moment is shifted by (p_site − com) × F)."""
-    body = robot.ee_body_id if body_id is None else body_id
-    f, m = wrench_world[:3], wrench_world[3:]
-    lever = data.site_xpos[robot.ee_site_id] - data.xipos[body]
-    xfrc = jnp.zeros((robot.mj_model.nbody, 6), data.qpos.dtype)
-    return xfrc.at[body].set(jnp.concatenate([f, m + jnp.cross(lever, f)]))
-
-
 def rollout(
     robot: Robot,
     gains: Gains,
@@ -101,7 +89,7 @@ def rollout(
         tau, s = control(robot, d, gains, target, s, config, model=m, step=k)
         xfrc = None if xfrc_fn is None else xfrc_fn(k, d)
         rec = record(robot, d, target, tau)
-        d = physics.finish(m, d, tau, xfrc)
+        d = physics.advance(m, d, tau, xfrc)
         return (d, s), rec
 
     (d, _), recs = jax.lax.scan(body, (d0, s0), jnp.arange(steps))

@@ -535,6 +535,7 @@ class BlackBox:
         import jax.numpy as jnp
 
         from nsi_jax.simulation import engine
+        from nsi_jax.simulation.layout import EpisodeLayout
 
         from ..tuner import place
 
@@ -547,7 +548,7 @@ class BlackBox:
         self.sample = engine.sample_program(p.robot, p.spec, ctx.program_dir)
         self.key = jax.random.key(ctx.settings.seed)
         # the same layout as the gradient tuner's: episodes sharded over every device
-        self.layout = engine.EpisodeLayout.over_devices(ctx.settings.batch)
+        self.layout = EpisodeLayout.over_devices(ctx.settings.batch)
         self.valid = self.layout.valid()
         self.x0 = jax.device_get(self.param.flatten(ctx.theta0)).astype("float64")
         self.dtype = self.param.flatten(ctx.theta0).dtype
