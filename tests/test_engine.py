@@ -148,7 +148,7 @@ _SHARDED = textwrap.dedent(
     import nsi_jax, jax, numpy as np, sys
     sys.path.insert(0, {tests!r})
     from test_engine import SPEC, N
-    from nsi_jax import engine
+    from nsi_jax.simulation import engine
     assert len(jax.devices()) == 2, jax.devices()
     r = nsi_jax.load_robot("panda")
     g = nsi_jax.Gains.default(r)

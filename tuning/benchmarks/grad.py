@@ -28,8 +28,8 @@ CHILD = textwrap.dedent(
     import json, resource, sys, time, dataclasses
     t0 = time.perf_counter()
     import nsi_jax, jax, jax.numpy as jnp
-    from nsi_jax import cache, engine
-    from nsi_jax.runtime.program_cache import program_jit
+    from nsi_jax.runtime import cache
+    from nsi_jax.runtime.jit import program_jit
     from tuning import objective as ob
     from tuning.params import Parameterization
     from tuning.tuner import Tuner, TuneSettings
