@@ -22,13 +22,13 @@ import pytest
 from conftest import suite_xla_cache
 
 import nsi_jax
-from nsi_jax.runtime import cache, program_cache
+from nsi_jax.runtime import cache, digests, prefetch, program_cache, program_file, tree_data
 from nsi_jax.runtime.program_cache import CachedProgram, ProgramCacheWarning
 from nsi_jax.simulation import engine, loop
 from nsi_jax.simulation.episodes import EpisodeSpec
 
 
-@program_cache.register_tree_class
+@tree_data.register_tree_class
 class Out(NamedTuple):
     y: jax.Array
     key: jax.Array
@@ -175,7 +175,7 @@ def _replace_body(path, body: bytes) -> None:
 
 def _edit_header(path, edit) -> None:
     raw = path.read_bytes()
-    m = len(program_cache.MAGIC)
+    m = len(program_file.MAGIC)
     n = int.from_bytes(raw[m : m + 8], "little")
     header = json.loads(raw[m + 8 : m + 8 + n])
     edit(header)
@@ -201,10 +201,10 @@ def test_an_entry_that_would_run_code_is_not_run(tmp_path):
     assert len(rebuilt) == 1 and "rebuilding" in str(rebuilt[0].message), caught
     assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
     _replace_body(path, pickle.dumps({"serialized": _OpensAMarker(marker)}))
-    program_cache.prefetch([path])  # the background reader does not run it either
-    program_cache._join_prefetch_threads()
+    prefetch.prefetch([path])  # the background reader does not run it either
+    prefetch.join_prefetch_threads()
     assert not marker.exists()
-    assert program_cache._PREFETCHED.pop(path).exception() is not None  # refused there too
+    assert prefetch._PREFETCHED.pop(path).exception() is not None  # refused there too
 
 
 @pytest.mark.parametrize(
@@ -292,11 +292,11 @@ def test_tree_structures_round_trip_as_plain_data(panda):
     ]
     for tree in trees:
         treedef = jax.tree.structure(tree)
-        data = json.loads(json.dumps(program_cache.tree_to_data(treedef)))
-        assert program_cache.tree_from_data(data) == treedef
+        data = json.loads(json.dumps(tree_data.tree_to_data(treedef)))
+        assert tree_data.tree_from_data(data) == treedef
     # a class whose name is not registered is refused, whatever it names
     with pytest.raises(ValueError, match="not a registered class"):
-        program_cache.tree_from_data(["builtins.eval", None, []])
+        tree_data.tree_from_data(["builtins.eval", None, []])
     # mutated structures (children added or dropped, kinds and static data swapped): each is
     # refused with a ValueError or reads back as a structure that rebuilds itself; none
     # crashes the process (a custom node short of children would crash jaxlib's unflatten)
@@ -307,10 +307,10 @@ def test_tree_structures_round_trip_as_plain_data(panda):
         "dict",
         "None",
         "nsi_jax.law.gains.Gains",
-        program_cache._class_name(Out),
+        tree_data._class_name(Out),
     ]
     auxes = [None, ["a"], ["a", "b"], {"tuple": ["inertia", "inertia"]}, {"tuple": []}, 3]
-    samples = [program_cache.tree_to_data(jax.tree.structure(t)) for t in trees]
+    samples = [tree_data.tree_to_data(jax.tree.structure(t)) for t in trees]
 
     def mutate(node):
         if node == "*" or rng.random() < 0.5:
@@ -332,7 +332,7 @@ def test_tree_structures_round_trip_as_plain_data(panda):
     for i in range(300):
         data = mutate(samples[i % len(samples)])
         try:
-            treedef = program_cache.tree_from_data(data)
+            treedef = tree_data.tree_from_data(data)
         except ValueError:
             refused += 1
             continue
@@ -376,7 +376,7 @@ def test_unwritable_folder_warns_and_runs(tmp_path):
 def test_pruning_keeps_the_newest(tmp_path):
     for i in range(5):
         (tmp_path / f"p{i}.nsiprog").write_bytes(b"x")
-    program_cache._prune(tmp_path, keep=3)
+    program_file.prune(tmp_path, keep=3)
     assert len(list(tmp_path.glob("*.nsiprog"))) == 3
 
 
@@ -384,16 +384,14 @@ def test_robot_digest_sees_the_model(panda):
     """Same robot → same digest (across loads, since it is used across processes); a changed
     model or end-effector limit → a different one."""
     again = nsi_jax.load_robot("panda")
-    assert program_cache.robot_digest(panda) == program_cache.robot_digest(again)
+    assert digests.robot_digest(panda) == digests.robot_digest(again)
     heavier = dataclasses.replace(
         again, mjx_model=again.mjx_model.replace(body_mass=again.mjx_model.body_mass * 1.01)
     )
-    assert program_cache.robot_digest(heavier) != program_cache.robot_digest(panda)
+    assert digests.robot_digest(heavier) != digests.robot_digest(panda)
     limited = dataclasses.replace(again, torque_limits=again.torque_limits * 0.5)
-    assert program_cache.robot_digest(limited) != program_cache.robot_digest(panda)
-    assert program_cache.robot_digest(nsi_jax.load_robot("iiwa14")) != program_cache.robot_digest(
-        panda
-    )
+    assert digests.robot_digest(limited) != digests.robot_digest(panda)
+    assert digests.robot_digest(nsi_jax.load_robot("iiwa14")) != digests.robot_digest(panda)
 
 
 def test_engine_key_parts_follow_spec_config_and_robot(panda, tmp_path):
@@ -467,24 +465,24 @@ def test_enable_after_the_first_compile_takes_effect(tmp_path):
 def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     args = _args()
     CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)
-    program_cache.remember(tmp_path, {"command": "toy"})
-    (path,) = program_cache.recall(tmp_path, {"command": "toy"})  # this folder's entries only
-    assert path.name.startswith("toy-") and program_cache.recall(tmp_path, {"other": 1}) == []
+    prefetch.remember(tmp_path, {"command": "toy"})
+    (path,) = prefetch.recall(tmp_path, {"command": "toy"})  # this folder's entries only
+    assert path.name.startswith("toy-") and prefetch.recall(tmp_path, {"other": 1}) == []
     # a note naming files outside the folder: skipped (only this folder's entries are read)
-    hint = program_cache._hint_path(tmp_path, {"command": "elsewhere"})
+    hint = prefetch._hint_path(tmp_path, {"command": "elsewhere"})
     hint.write_text(json.dumps(["../x.nsiprog", str(tmp_path / "y.nsiprog"), path.name]))
-    assert program_cache.recall(tmp_path, {"command": "elsewhere"}) == [path]
-    program_cache.prefetch([path, tmp_path / "missing.nsiprog"])
+    assert prefetch.recall(tmp_path, {"command": "elsewhere"}) == [path]
+    prefetch.prefetch([path, tmp_path / "missing.nsiprog"])
     prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
     out = prog(*args)
-    assert path not in program_cache._PREFETCHED  # taken by the call
+    assert path not in prefetch._PREFETCHED  # taken by the call
     assert prog.last_source == "loaded" and prog.last_prefetched
     assert _leaves_equal(out, TOY(*args))  # the typed key in and out included
     # a prefetched file under another key's name is read but not used: the call's own key rules
     other = CachedProgram(TOY, "toy", {"v": 2}, tmp_path)
     wrong = other.path_for(other.digest(other.ingredients(args)))
     wrong.write_bytes(path.read_bytes())  # the {"v": 1} program filed under {"v": 2}'s name
-    program_cache.prefetch([wrong])
+    prefetch.prefetch([wrong])
     with pytest.warns(ProgramCacheWarning, match="ingredients differ"):
         other(*args)
     assert other.last_source == "exported" and not other.last_prefetched
@@ -494,7 +492,7 @@ _SHARDED_PREFETCH = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import jax.monitoring as monitoring
-from nsi_jax import cache, program_cache
+from nsi_jax.runtime import cache, prefetch
 from nsi_jax.simulation.layout import EpisodeLayout
 from nsi_jax.runtime.program_cache import CachedProgram
 
@@ -515,9 +513,9 @@ layout = EpisodeLayout.over_devices(6)
 x = layout.put(np.arange(24, dtype=np.float32).reshape(6, 4) / 10)
 w = jnp.asarray([0.5, 2.0], jnp.float32)  # replicated: committed to no device
 if mode == "prefetch":
-    program_cache.prefetch(program_cache.recall(cache.program_dir(), {"c": 1}))
+    prefetch.prefetch(prefetch.recall(cache.program_dir(), {"c": 1}))
 out = prog(w, x)
-program_cache.remember(cache.program_dir(), {"c": 1})
+prefetch.remember(cache.program_dir(), {"c": 1})
 print(json.dumps({"devices": len(jax.devices()), "source": prog.last_source,
                   "prefetched": prog.last_prefetched, "counts": counts,
                   "sharding": str(out.sharding.spec), "out": np.asarray(out).tolist()}))
@@ -553,12 +551,12 @@ def test_prefetch_of_a_program_sharded_over_two_devices(tmp_path):
 
 _EXIT_DURING_PREFETCH = """
 import atexit, sys, threading
-from nsi_jax import program_cache
-# registered before the prefetch, so it runs after program_cache's own exit hook (LIFO)
+from nsi_jax.runtime import prefetch
+# registered before the prefetch, so it runs after the prefetch module's own exit hook (LIFO)
 atexit.register(lambda: print("alive at exit:", any(
     t.is_alive() for t in threading.enumerate()
-    if t.name.startswith(program_cache.PREFETCH_THREAD))))
-program_cache.prefetch([sys.argv[1]])
+    if t.name.startswith(prefetch.PREFETCH_THREAD))))
+prefetch.prefetch([sys.argv[1]])
 sys.exit(0)  # at once: the prefetch is still reading and compiling
 """
 

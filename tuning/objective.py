@@ -44,7 +44,8 @@ from nsi_jax.errors import ConfigError
 from nsi_jax.law.controller import ControllerConfig
 from nsi_jax.plant.robot import Robot
 from nsi_jax.runtime.config import from_dict, to_dict
-from nsi_jax.runtime.program_cache import program_jit, register_tree_class
+from nsi_jax.runtime.jit import program_jit
+from nsi_jax.runtime.tree_data import register_tree_class
 from nsi_jax.simulation import loop
 from nsi_jax.simulation.episodes import (
     EpisodeSpec,
@@ -211,7 +212,7 @@ class Problem:
 
     def key_parts(self) -> dict[str, Any]:
         """What the traced programs depend on (for the serialized-program cache)."""
-        from nsi_jax.runtime.program_cache import robot_digest
+        from nsi_jax.runtime.digests import robot_digest
 
         return {
             "tuning_source": _TUNING_SOURCE,
@@ -229,7 +230,7 @@ def _tuning_source() -> str:
     """Digest of the tuning code that the gradient program traces (fixed at import)."""
     from pathlib import Path
 
-    from nsi_jax.runtime.program_cache import package_digest
+    from nsi_jax.runtime.digests import package_digest
 
     untraced = ("cli.py", "run.py", "report.py")  # the command line, its steps, the reports
     return package_digest(

@@ -45,19 +45,18 @@ def program_hint(command: str, args: argparse.Namespace) -> dict:
 
 def warm_start(command: str, args: argparse.Namespace) -> dict | None:
     """Start loading, in background threads, the compiled programs that the last run of the
-    same command line used (:func:`nsi_jax.runtime.program_cache.prefetch`): they load while this
-    run
+    same command line used (:func:`nsi_jax.runtime.prefetch.prefetch`): they load while this run
     still imports, reads its robot and samples episodes. Each program's first call checks its
     own key, so a stale hint costs some background work, never a wrong program. Call it after
     :func:`setup_compilation_cache` (the background compiles read JAX's cache too). Returns the
     hint to pass to :func:`remember_programs` at the end (None when the caches are off)."""
-    from nsi_jax.runtime import cache, program_cache
+    from nsi_jax.runtime import cache, prefetch
 
     folder = cache.program_dir()
     if folder is None:
         return None
     hint = program_hint(command, args)
-    program_cache.prefetch(program_cache.recall(folder, hint))
+    prefetch.prefetch(prefetch.recall(folder, hint))
     return hint
 
 
@@ -65,6 +64,6 @@ def remember_programs(hint: dict | None) -> None:
     """Record the programs this run used under ``hint`` (from :func:`warm_start`)."""
     if hint is None:
         return
-    from nsi_jax.runtime import cache, program_cache
+    from nsi_jax.runtime import cache, prefetch
 
-    program_cache.remember(cache.program_dir(), hint)
+    prefetch.remember(cache.program_dir(), hint)

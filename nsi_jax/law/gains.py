@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ConfigError
-from ..runtime.program_cache import register_tree_class
+from ..runtime.tree_data import register_tree_class
 
 if TYPE_CHECKING:
     from ..plant.robot import Robot

@@ -7,5 +7,18 @@ from .._lazy import submodules
 
 __getattr__, __dir__ = submodules(
     __name__,
-    ("_timings", "_xla", "atomic", "cache", "config", "distributed", "jit", "program_cache"),
+    (
+        "_timings",
+        "_xla",
+        "atomic",
+        "cache",
+        "config",
+        "digests",
+        "distributed",
+        "jit",
+        "prefetch",
+        "program_cache",
+        "program_file",
+        "tree_data",
+    ),
 )

@@ -34,7 +34,8 @@ from ..law.controller import ControllerConfig
 from ..law.gains import Gains
 from ..plant.robot import Robot
 from ..runtime import cache, distributed
-from ..runtime.program_cache import CachedProgram, program_jit, robot_digest
+from ..runtime.digests import robot_digest
+from ..runtime.program_cache import CachedProgram, program_jit
 from . import loop, metrics
 from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
 from .layout import EpisodeLayout, replicate

@@ -21,7 +21,7 @@ from ..errors import ConfigError
 from ..plant.robot import Robot
 from ..runtime.config import from_dict, load_yaml, to_dict
 from ..runtime.jit import program_jit
-from ..runtime.program_cache import register_tree_class
+from ..runtime.tree_data import register_tree_class
 
 TARGET_KINDS = ("hold", "min_jerk", "circle")
 PULSE_SHAPES = ("rect", "half_sine")

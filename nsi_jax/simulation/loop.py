@@ -43,7 +43,7 @@ from ..plant._mjx import mjx
 from ..plant.dynamics import Terms, coriolis_times, gravity_torque, terms
 from ..plant.robot import Robot
 from ..plant.target import Target
-from ..runtime.program_cache import register_tree_class
+from ..runtime.tree_data import register_tree_class
 from . import metrics, scenario
 from .episodes import Episodes, EpisodeSpec
 

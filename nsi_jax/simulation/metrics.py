@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..law import linalg as la
-from ..runtime.program_cache import register_tree_class
+from ..runtime.tree_data import register_tree_class
 
 # Where the rate-limit penalty starts, as a share of the limit's largest change per step.
 # The steps that reach the limit are the tail of the per-step requests that velocity noise

@@ -492,7 +492,8 @@ def _first_and_warm(first: float, warm: Sequence[float]) -> float:
 def forward_program(ctx: Context):
     """The forward minibatch loss ``(θ, episodes, valid) -> (loss, terms)``, jitted, through
     the serialized-program cache (a fresh object: its load/compile is the caller's cost)."""
-    from nsi_jax.runtime.program_cache import CachedProgram, program_jit
+    from nsi_jax.runtime.jit import program_jit
+    from nsi_jax.runtime.program_cache import CachedProgram
 
     from ..objective import loss_fn
 
