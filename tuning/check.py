@@ -37,6 +37,7 @@ from nsi_jax.files.family_names import FAMILIES
 from nsi_jax.law.controller import ControllerConfig
 from nsi_jax.law.gains import Gains
 from nsi_jax.plant.robot import Robot
+from nsi_jax.robot_formats.provenance import read_provenance
 from nsi_jax.simulation import engine
 from nsi_jax.simulation.episodes import EpisodeSpec, SensingSpec
 
@@ -45,9 +46,6 @@ from . import report
 from .risk import parse_risk
 
 FORMATS = ("canonical", *FAMILIES)
-PROVENANCE_PREFIX = "# nsi_jax_provenance: "
-"""An exported robot-side file carries the canonical file's provenance on one comment line
-starting with this prefix, as JSON (YAML loaders ignore comments)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,18 +72,6 @@ class HeldOut:
     as_recorded: bool = True  # the very episodes of the tuning run's held-out evaluation
 
 
-def read_provenance_line(text: str) -> dict[str, Any]:
-    """The JSON provenance of an exported robot-side file ({} if it has none)."""
-    for line in text.splitlines():
-        if line.startswith(PROVENANCE_PREFIX):
-            try:
-                doc = json.loads(line[len(PROVENANCE_PREFIX) :])
-            except json.JSONDecodeError as e:
-                raise ConfigError(f"provenance comment is not valid JSON: {e}") from e
-            return doc if isinstance(doc, dict) else {}
-    return {}
-
-
 def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> CheckSource:
     """Gains, law and provenance of ``path`` (``fmt``: one of :data:`FORMATS`)."""
     p = Path(path).expanduser()
@@ -109,7 +95,7 @@ def load_source(path: str | Path, robot: Robot, fmt: str = "canonical") -> Check
         rsg.gains,
         _family_law(rsg.family, rsg.options),
         rsg.family,
-        read_provenance_line(p.read_text(encoding="utf-8")),
+        read_provenance(p.read_text(encoding="utf-8")),
     )
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -22,10 +21,6 @@ from nsi_jax.files.family_names import FAMILIES
 from . import options
 
 ROBOT_FORMATS = FAMILIES
-
-PROVENANCE_KEY = "nsi_jax_provenance: "
-"""Header line (after '# ') holding the canonical file's ``meta`` as JSON (tuning.check reads
-it back: spec, objective, settings, held-out metrics)."""
 
 
 def add(sub, assessors: Sequence[str] = ()) -> None:
@@ -159,6 +154,7 @@ def _header(src: Path, robot, family: str, rsg, notes: list[str], meta: Mapping)
     ``meta`` as one JSON line (nsi-jax check re-simulates the tune's held-out set from it)."""
     import nsi_jax
     from nsi_jax.robot_formats import header_lines
+    from nsi_jax.robot_formats.provenance import provenance_line
 
     heldout = meta.get("heldout") if isinstance(meta.get("heldout"), Mapping) else None
     provenance = {k: v for k, v in meta.items() if k != "robot_side"}
@@ -174,7 +170,7 @@ def _header(src: Path, robot, family: str, rsg, notes: list[str], meta: Mapping)
     )
     header += margin_lines(meta.get("margins"))
     if provenance:
-        header.append(PROVENANCE_KEY + json.dumps(provenance, sort_keys=True, default=str))
+        header.append(provenance_line(provenance))
     return header
 
 
