@@ -390,50 +390,22 @@ def load_robot(
     """
     xml, meta = _resolve(name_or_path)
     where = xml if not meta else Path(xml.parent / "robot.yaml")
-    frame = ee or ee_site or meta.get("ee") or meta.get("ee_site")
-    if ee_offset_m is None:
-        ee_offset_m = meta.get("ee_offset_m")
-    if joints is None:
-        joints = meta.get("joints")
-    if contacts is None:
-        contacts = bool(meta.get("contacts", False))
-    plant = build_plant(xml, frame, ee_offset_m, joints, contacts, meshes)
+    plant = _plant_of(xml, meta, ee or ee_site, ee_offset_m, joints, contacts, meshes)
     mj = plant.model
     if not joint_limits:
         mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
     site_id = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, plant.ee_site)
     n = mj.nv
     joint_names = plant.arm_joints
-
-    q0 = _vector(meta, "q0_rad", n, where)
-    q0_source = "robot.yaml q0_rad"
-    if q0 is None:
-        q0 = plant.held_qpos[plant.arm_qpos_original].copy()
-        q0_source = plant.held_from
+    q0, q0_source = _initial_posture(meta, plant, n, where)
     tau, tau_src = _torque_limits(meta, torque_limits_Nm, plant, where)
-    vel = _vector(meta, "velocity_limits_rad_s", n, where)
-    vel_src = ("robot.yaml",) * n
-    if vel is None:
-        vel = np.full(n, np.inf)
-        vel_src = ("none",) * n  # MJCF has no velocity limits
+    vel, vel_src = _velocity_limits(meta, n, where)
     qlim = np.where(mj.jnt_limited[:, None].astype(bool), mj.jnt_range, np.array([-np.inf, np.inf]))
     bounds = {k: tuple(float(x) for x in v) for k, v in (meta.get("gain_bounds") or {}).items()}
     _check_ros_names(meta, n, where)
-    report = LoadReport(
-        **plant.report_parts,
-        q0_source=q0_source,
-        torque_limits_Nm=tuple(float(x) for x in tau),
-        torque_limit_sources=tau_src,
-        velocity_limits_rad_s=tuple(float(x) for x in vel),
-        velocity_limit_sources=vel_src,
-        manipulability_q0=manipulability(mj, site_id, q0),
-    )
-
-    mjx_model = _put_model(mj, jnp.dtype(dtype))
+    report = _load_report(plant, site_id, (q0, q0_source), (tau, tau_src), (vel, vel_src))
     return Robot(
         name=str(meta.get("name", xml.stem)),
-        mj_model=mj,
-        mjx_model=mjx_model,
         ee_site=plant.ee_site,
         ee_site_id=int(site_id),
         ee_body_id=int(mj.site_bodyid[site_id]),
@@ -446,12 +418,80 @@ def load_robot(
         gain_bounds=bounds,
         path=xml,
         metadata=dict(meta),
+        **_model_fields(mj, jnp.dtype(dtype)),
+        report=report,
+    )
+
+
+def _model_fields(mj: mujoco.MjModel, dtype) -> dict[str, Any]:
+    """The Robot fields derived from the plant ``mj``: the MJX model in ``dtype``, its data
+    template, the body subtree matrix, per-dof joint kinds and bodies."""
+    mjx_model = _put_model(mj, dtype)
+    return dict(
+        mj_model=mj,
+        mjx_model=mjx_model,
         subtree_matrix=_subtree_matrix(mj),
         dof_is_hinge=np.asarray(mj.jnt_type[mj.dof_jntid] == mujoco.mjtJoint.mjJNT_HINGE),
         dof_body=np.asarray(mj.dof_bodyid, dtype=np.int64),
         data_template=_make_data(mjx_model),
-        report=report,
     )
+
+
+def _load_report(plant: Plant, site_id: int, q0, torque, velocity) -> LoadReport:
+    """What loading did: the plant's report parts, and (value, source) of q0, the torque
+    limits [Nm | N] and the velocity limits; the manipulability at q0."""
+    (q, q0_source), (tau, tau_src), (vel, vel_src) = q0, torque, velocity
+    return LoadReport(
+        **plant.report_parts,
+        q0_source=q0_source,
+        torque_limits_Nm=tuple(float(x) for x in tau),
+        torque_limit_sources=tau_src,
+        velocity_limits_rad_s=tuple(float(x) for x in vel),
+        velocity_limit_sources=vel_src,
+        manipulability_q0=manipulability(plant.model, site_id, q),
+    )
+
+
+def _plant_of(
+    xml: Path,
+    meta: Mapping[str, Any],
+    ee: str | None,
+    ee_offset_m: Sequence[float] | None,
+    joints: Sequence[str] | None,
+    contacts: bool | None,
+    meshes: str,
+) -> Plant:
+    """The arm-only plant of ``xml``; each option not given comes from the metadata."""
+    frame = ee or meta.get("ee") or meta.get("ee_site")
+    if ee_offset_m is None:
+        ee_offset_m = meta.get("ee_offset_m")
+    if joints is None:
+        joints = meta.get("joints")
+    if contacts is None:
+        contacts = bool(meta.get("contacts", False))
+    return build_plant(xml, frame, ee_offset_m, joints, contacts, meshes)
+
+
+def _initial_posture(
+    meta: Mapping[str, Any], plant: Plant, n: int, where: Path
+) -> tuple[np.ndarray, str]:
+    """(q0 (n,) [rad | m], its source): robot.yaml's ``q0_rad``, else the plant's held values
+    of the arm joints (keyframe "home" or qpos0)."""
+    q0 = _vector(meta, "q0_rad", n, where)
+    if q0 is None:
+        return plant.held_qpos[plant.arm_qpos_original].copy(), plant.held_from
+    return q0, "robot.yaml q0_rad"
+
+
+def _velocity_limits(
+    meta: Mapping[str, Any], n: int, where: Path
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """(n,) joint velocity limits [rad/s | m/s] and their sources: robot.yaml's, else none
+    (inf: an MJCF has no velocity limits)."""
+    vel = _vector(meta, "velocity_limits_rad_s", n, where)
+    if vel is None:
+        return np.full(n, np.inf), ("none",) * n
+    return vel, ("robot.yaml",) * n
 
 
 def _torque_limits(

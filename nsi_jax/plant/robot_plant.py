@@ -600,56 +600,18 @@ def build_plant(
     ee_label = f"{kind} {ee!r}"
     arm = _arm_joints(m, ee_body, joints, xml, ee_label)
     _check_arm(m, arm, xml, ee_label)
-    arm_set = set(arm)
-    held = [j for j in range(m.njnt) if j not in arm_set]
-    arm_bodies = {int(m.jnt_bodyid[j]) for j in arm}
-
-    def root(b: int) -> int:
-        return _rigid_root(m, arm_bodies, b)
-
-    # held values: keyframe "home", else qpos0
-    key = mujoco.mj_name2id(m, _OBJ.mjOBJ_KEY, "home")
-    qpos = m.key_qpos[key].copy() if key >= 0 else m.qpos0.copy()
-    held_from = "keyframe 'home'" if key >= 0 else "qpos0"
-    d = mujoco.MjData(m)
-    d.qpos[:] = qpos
-    mujoco.mj_kinematics(m, d)
-
+    held = [j for j in range(m.njnt) if j not in set(arm)]
+    qpos, held_from, d = _held_values(m)
     # record what goes (ids refer to `m`, compiled from `spec`), then edit the spec
     infos, act_joints = _actuators(m)
     limits = tuple(actuator_torque_limit(m, j, infos, act_joints) for j in arm)
-    del_tendons, touches, removed = _tendon_plan(m, arm_set, root)
-    del_eqs, eq_removed, eq_warnings = _equality_plan(m, arm_set, touches, root, xml)
-    removed += eq_removed
-    warnings += eq_warnings
-    if m.nsensor:
-        removed.append(f"{m.nsensor} sensor(s)")
-    if m.nkey:
-        removed.append(f"{m.nkey} keyframe(s) (q0 and the held values are read from them first)")
-    warnings += [
-        f"free joint {_joint_label(m, j)!r} (off the arm's chain) is held: its body is fixed "
-        "where the keyframe puts it"
-        for j in held
-        if int(m.jnt_type[j]) == int(_JNT.mjJNT_FREE)
-    ]
+    del_tendons, del_eqs, removed, plan_warnings = _removal_plan(m, arm, held, xml)
+    warnings += plan_warnings
     _weld(spec, m, d, held)
     pairs = _strip(spec, del_eqs, del_tendons, contacts)
     ee_site = _add_ee_site(spec, m, kind, str(ee), ee_id, offset)
-    try:
-        plant = spec.compile()
-    except ValueError as e:
-        raise RobotModelError(
-            f"building the arm-only plant of '{xml}' failed in MuJoCo: {e}"
-        ) from e
-    if plant.nv != len(arm):  # a joint the analysis missed (e.g. inside an attached model)
-        raise RobotModelError(
-            f"'{xml}': the plant has {plant.nv} dofs but {len(arm)} arm joints were found; "
-            "report this model to nsi_jax"
-        )
+    plant = _compile_plant(spec, xml, len(arm))
     warnings += _plant_warnings(plant)
-    plant_arm_bodies = {int(b) for b in plant.jnt_bodyid}
-    moving = [b for b in range(plant.nbody) if _rigid_root(plant, plant_arm_bodies, b) > 0]
-    collidable = int(np.sum((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
     parts = dict(
         source=str(xml),
         arm_joints=tuple(_joint_label(m, j) for j in arm),
@@ -661,16 +623,13 @@ def build_plant(
         held_from=held_from,
         actuators=tuple(infos),
         removed=tuple(removed),
-        contact_geoms_disabled=0 if contacts else collidable,
-        contact_pairs_removed=pairs,
-        contacts_kept=bool(contacts),
+        **_contact_parts(m, contacts, pairs),
         mesh_geoms_dropped=dropped,
         ee=(kind, str(ee)),
         ee_offset_m=tuple(float(x) for x in offset),
         ee_site=ee_site,
         ee_body=_name(m, _OBJ.mjOBJ_BODY, ee_body),
-        total_mass_kg=float(np.sum(plant.body_mass)),
-        moving_mass_kg=float(sum(plant.body_mass[b] for b in moving)),
+        **_mass_parts(plant),
         warnings=tuple(warnings),
     )
     return Plant(
@@ -683,6 +642,83 @@ def build_plant(
         held_from=held_from,
         actuator_limits=limits,
         report_parts=parts,
+    )
+
+
+def _held_values(m: mujoco.MjModel) -> tuple[np.ndarray, str, mujoco.MjData]:
+    """(qpos, where it comes from, data at it after kinematics): the keyframe "home", else
+    qpos0. The joints off the arm are welded where these values put them."""
+    key = mujoco.mj_name2id(m, _OBJ.mjOBJ_KEY, "home")
+    qpos = m.key_qpos[key].copy() if key >= 0 else m.qpos0.copy()
+    held_from = "keyframe 'home'" if key >= 0 else "qpos0"
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    return qpos, held_from, d
+
+
+def _removal_plan(
+    m: mujoco.MjModel, arm: Sequence[int], held: Sequence[int], xml: Path
+) -> tuple[set[int], set[int], list[str], list[str]]:
+    """(tendons to delete, equalities to delete, what goes as report lines, warnings): what the
+    arm-only plant cannot keep of ``m`` (tendons and equalities off the arm or across held
+    joints, sensors, keyframes), and the free joints that are held."""
+    arm_set = set(arm)
+    arm_bodies = {int(m.jnt_bodyid[j]) for j in arm}
+
+    def root(b: int) -> int:
+        return _rigid_root(m, arm_bodies, b)
+
+    del_tendons, touches, removed = _tendon_plan(m, arm_set, root)
+    del_eqs, eq_removed, warnings = _equality_plan(m, arm_set, touches, root, xml)
+    removed += eq_removed
+    if m.nsensor:
+        removed.append(f"{m.nsensor} sensor(s)")
+    if m.nkey:
+        removed.append(f"{m.nkey} keyframe(s) (q0 and the held values are read from them first)")
+    warnings += [
+        f"free joint {_joint_label(m, j)!r} (off the arm's chain) is held: its body is fixed "
+        "where the keyframe puts it"
+        for j in held
+        if int(m.jnt_type[j]) == int(_JNT.mjJNT_FREE)
+    ]
+    return del_tendons, del_eqs, removed, warnings
+
+
+def _compile_plant(spec, xml: Path, n_arm: int) -> mujoco.MjModel:
+    """The edited spec compiled; RobotModelError if MuJoCo refuses it or if its dofs are not
+    the ``n_arm`` arm joints."""
+    try:
+        plant = spec.compile()
+    except ValueError as e:
+        raise RobotModelError(
+            f"building the arm-only plant of '{xml}' failed in MuJoCo: {e}"
+        ) from e
+    if plant.nv != n_arm:  # a joint the analysis missed (e.g. inside an attached model)
+        raise RobotModelError(
+            f"'{xml}': the plant has {plant.nv} dofs but {n_arm} arm joints were found; "
+            "report this model to nsi_jax"
+        )
+    return plant
+
+
+def _contact_parts(m: mujoco.MjModel, contacts: bool, pairs: int) -> dict:
+    """The report's contact fields: geoms whose contacts were disabled, pairs removed, kept."""
+    collidable = int(np.sum((m.geom_contype != 0) | (m.geom_conaffinity != 0)))
+    return dict(
+        contact_geoms_disabled=0 if contacts else collidable,
+        contact_pairs_removed=pairs,
+        contacts_kept=bool(contacts),
+    )
+
+
+def _mass_parts(plant: mujoco.MjModel) -> dict:
+    """The report's masses [kg]: every body of the plant, and those the arm's joints move."""
+    plant_arm_bodies = {int(b) for b in plant.jnt_bodyid}
+    moving = [b for b in range(plant.nbody) if _rigid_root(plant, plant_arm_bodies, b) > 0]
+    return dict(
+        total_mass_kg=float(np.sum(plant.body_mass)),
+        moving_mass_kg=float(sum(plant.body_mass[b] for b in moving)),
     )
 
 
