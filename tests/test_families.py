@@ -614,9 +614,9 @@ def test_family_parameterization_errors():
 
 
 def test_tune_family_names_match():
-    from tuning import cli
+    from tuning.commands import tune
 
-    assert cli.FAMILIES == fam.FAMILIES
+    assert tune.FAMILIES == fam.FAMILIES
 
 
 @pytest.mark.parametrize(

@@ -234,7 +234,7 @@ def _tuning_source() -> str:
 
     untraced = ("cli.py", "run.py", "report.py")  # the command line, its steps, the reports
     return package_digest(
-        Path(__file__).resolve().parent, skip_names=untraced, skip_dirs=("benchmarks",)
+        Path(__file__).resolve().parent, skip_names=untraced, skip_dirs=("benchmarks", "commands")
     )
 
 
