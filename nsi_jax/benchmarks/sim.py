@@ -200,30 +200,7 @@ def peak_memory(episodes: int, duration: float, chunk: int) -> tuple[float, floa
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="nsi-jax bench sim", description=__doc__.splitlines()[0])
-    p.add_argument("--batch", type=int, default=1024, help="episodes per call for (a) and (b)")
-    p.add_argument("--steps", type=int, default=1000, help="control steps of 1 ms")
-    p.add_argument("--chunk-size", type=int, default=None, help="chunk of (a) (default: batch)")
-    p.add_argument("--timeout", type=float, default=900.0, help="limit for (a) [s]")
-    p.add_argument("--fallback-chunk", type=int, default=256, help="chunk of (a) after a hang")
-    p.add_argument("--numpy-steps", type=int, default=3000, help="timed steps of (c)")
-    p.add_argument(
-        "--damping",
-        choices=("inertia", "unit_mass"),
-        default="inertia",
-        help="damping mode of the gains in (a) and (c) (default: inertia, the default gains)",
-    )
-    p.add_argument("--repeats", type=int, default=5, help="warm (a), (b) pairs timed (median)")
-    p.add_argument("--memory-episodes", type=int, default=4096)
-    p.add_argument("--memory-duration", type=float, default=2.0)
-    p.add_argument("--memory-chunk-size", type=int, default=256)
-    p.add_argument("--skip-memory", action="store_true")
-    a = p.parse_args(argv)
-    names = ("batch", "steps", "numpy_steps", "repeats", "memory_episodes", "fallback_chunk")
-    for name in names:
-        if getattr(a, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1")
-
+    a = _parse(argv)
     robot = nsi_jax.load_robot("panda")
     gains = bench_gains(robot, a.damping)
     print(
@@ -232,17 +209,10 @@ def main(argv=None) -> int:
         f"XLA flag in effect: {nsi_jax.flag_state()['in_effect']}",
         flush=True,
     )
-    chunk = a.batch if a.chunk_size is None else a.chunk_size
-    res = closed_loop_guarded(a.batch, chunk, a.steps, a.repeats, a.timeout, a.damping)
-    note, hung = "", res is None
-    if hung:
-        note = f"chunk {chunk} did not finish in {a.timeout:.0f} s (hang); "
-        print(f"  (a) {note}retrying at chunk {a.fallback_chunk}", flush=True)
-        chunk = a.fallback_chunk
-        res = closed_loop_guarded(a.batch, chunk, a.steps, a.repeats, a.timeout, a.damping)
-        if res is None:
-            print(f"  (a) chunk {chunk} did not finish either; giving up", flush=True)
-            return 1
+    measured = _closed_loops(a)
+    if measured is None:
+        return 1
+    res, chunk, note, hung = measured
     work = a.batch * a.steps
     rate_a, comp_a = work / res["warm_a"], res["first_a"] - res["warm_a"]
     rate_b, comp_b = work / res["warm_b"], res["first_b"] - res["warm_b"]
@@ -278,24 +248,70 @@ def main(argv=None) -> int:
     print(f"(c) extrapolated: {work / rate_c:.0f} s for {a.batch} x {a.steps} steps")
     if hung:
         print(f"note (a): {note}")
-
     if not a.skip_memory:
-        print(
-            f"\nmemory: nsi-jax simulate --episodes {a.memory_episodes} --duration "
-            f"{a.memory_duration:g} --chunk-size {a.memory_chunk_size} --no-cache (subprocess) ...",
-            flush=True,
-        )
-        rss, wall, rc = peak_memory(a.memory_episodes, a.memory_duration, a.memory_chunk_size)
-        status = (
-            "ok" if rss <= 4e9 and rc == 0 else "ABOVE TARGET" if rc == 0 else f"FAILED rc={rc}"
-        )
-        print(
-            f"peak RSS {rss / 1e9:.2f} GB ({rss / 2**20:,.0f} MiB), target <= 4 GB: {status}; "
-            f"wall {wall:.0f} s "
-            f"({a.memory_episodes * round(a.memory_duration * 1000) / wall:,.0f} env-steps/s "
-            "incl. start-up and compile)"
-        )
+        _memory(a)
     return 0
+
+
+def _parse(argv) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="nsi-jax bench sim", description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=1024, help="episodes per call for (a) and (b)")
+    p.add_argument("--steps", type=int, default=1000, help="control steps of 1 ms")
+    p.add_argument("--chunk-size", type=int, default=None, help="chunk of (a) (default: batch)")
+    p.add_argument("--timeout", type=float, default=900.0, help="limit for (a) [s]")
+    p.add_argument("--fallback-chunk", type=int, default=256, help="chunk of (a) after a hang")
+    p.add_argument("--numpy-steps", type=int, default=3000, help="timed steps of (c)")
+    p.add_argument(
+        "--damping",
+        choices=("inertia", "unit_mass"),
+        default="inertia",
+        help="damping mode of the gains in (a) and (c) (default: inertia, the default gains)",
+    )
+    p.add_argument("--repeats", type=int, default=5, help="warm (a), (b) pairs timed (median)")
+    p.add_argument("--memory-episodes", type=int, default=4096)
+    p.add_argument("--memory-duration", type=float, default=2.0)
+    p.add_argument("--memory-chunk-size", type=int, default=256)
+    p.add_argument("--skip-memory", action="store_true")
+    a = p.parse_args(argv)
+    names = ("batch", "steps", "numpy_steps", "repeats", "memory_episodes", "fallback_chunk")
+    for name in names:
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    return a
+
+
+def _closed_loops(a: argparse.Namespace):
+    """(a) and (b) timed in a guarded subprocess: (results, chunk, note, whether the first
+    chunk hung), retried once at ``--fallback-chunk`` after a hang; None if that hangs too."""
+    chunk = a.batch if a.chunk_size is None else a.chunk_size
+    res = closed_loop_guarded(a.batch, chunk, a.steps, a.repeats, a.timeout, a.damping)
+    note, hung = "", res is None
+    if hung:
+        note = f"chunk {chunk} did not finish in {a.timeout:.0f} s (hang); "
+        print(f"  (a) {note}retrying at chunk {a.fallback_chunk}", flush=True)
+        chunk = a.fallback_chunk
+        res = closed_loop_guarded(a.batch, chunk, a.steps, a.repeats, a.timeout, a.damping)
+        if res is None:
+            print(f"  (a) chunk {chunk} did not finish either; giving up", flush=True)
+            return None
+    return res, chunk, note, hung
+
+
+def _memory(a: argparse.Namespace) -> None:
+    """The peak memory of ``nsi-jax simulate`` on ``--memory-episodes`` episodes (subprocess)."""
+    print(
+        f"\nmemory: nsi-jax simulate --episodes {a.memory_episodes} --duration "
+        f"{a.memory_duration:g} --chunk-size {a.memory_chunk_size} --no-cache (subprocess) ...",
+        flush=True,
+    )
+    rss, wall, rc = peak_memory(a.memory_episodes, a.memory_duration, a.memory_chunk_size)
+    status = "ok" if rss <= 4e9 and rc == 0 else "ABOVE TARGET" if rc == 0 else f"FAILED rc={rc}"
+    print(
+        f"peak RSS {rss / 1e9:.2f} GB ({rss / 2**20:,.0f} MiB), target <= 4 GB: {status}; "
+        f"wall {wall:.0f} s "
+        f"({a.memory_episodes * round(a.memory_duration * 1000) / wall:,.0f} env-steps/s "
+        "incl. start-up and compile)"
+    )
 
 
 if __name__ == "__main__":
