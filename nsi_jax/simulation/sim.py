@@ -1,6 +1,11 @@
-"""Closed-loop simulation: controller → physics, as a ``lax.scan`` over control steps.
+"""Closed-loop simulation with per-step records: controller → physics, as a ``lax.scan`` over
+control steps.
 
-Written for one episode; batch with ``jax.vmap`` (the episode engine does that in chunks).
+Written for one episode; batch with ``jax.vmap``. The controller sees the true state and the
+model it is given; :mod:`nsi_jax.simulation.loop` (the episode engine's loop) adds what an
+episode does to the sensors and the plant and keeps metrics instead of records. Both step the
+plant the same way: ``physics.prepare``, the controller, ``physics.advance``.
+
 Time-varying inputs are pure functions of the step index traced into the scan:
 ``target_fn(k) -> Target`` and ``xfrc_fn(k, data) -> (nbody, 6)`` world-frame wrenches
 ``[force N, torque Nm]`` at each body's centre of mass (MuJoCo's ``xfrc_applied``).
