@@ -659,3 +659,18 @@ def test_crisp_dynamic_projector_regularization_key(panda):
     rsg, _, _ = rf.convert(gains, panda, "crisp", source_family="crisp", source_options=kin)
     assert rsg.extra["params"]["nullspace.regularization"] == pytest.approx(1e-5)
     assert "operational_space_regularization" not in rsg.extra["params"]
+
+
+def test_the_provenance_line_reads_back_what_export_writes():
+    """``export`` writes the provenance with provenance_line under the header's "# "; check
+    reads it with read_provenance: the same mapping (JSON types), {} without the line, and a
+    damaged line is a ConfigError naming it, not a silent {}."""
+    from nsi_jax.errors import ConfigError
+    from nsi_jax.robot_formats.provenance import provenance_line, read_provenance
+
+    meta = {"tool": "nsi-jax tune", "seed": 3, "heldout": {"after": {"peak_pos_mm": 1.5}}}
+    text = f"# header\n# {provenance_line(meta)}\nctrl:\n  ros__parameters: {{}}\n"
+    assert read_provenance(text) == meta
+    assert read_provenance("# header\nctrl: {}\n") == {}
+    with pytest.raises(ConfigError, match="provenance comment is not valid JSON"):
+        read_provenance(f"# {provenance_line(meta)[:-3]}\n")
