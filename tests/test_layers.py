@@ -65,3 +65,19 @@ def test_imports_go_down_the_layers(path):
     rank = ORDER.index(own)
     up = sorted(m for m in _imports(path) if _layer(m) not in ORDER[: rank + 1])
     assert not up, f"{path.relative_to(ROOT)} ({own}) imports a higher layer: {up}"
+
+
+def test_every_package_folder_is_in_the_wheel():
+    """pyproject.toml lists its packages by hand: a new folder missing there works in an
+    editable install and is absent from the wheel."""
+    import tomllib
+
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        ".".join(p.parent.relative_to(ROOT).parts)
+        for top in ("nsi_jax", "tuning")
+        for p in (ROOT / top).rglob("__init__.py")
+    }
+    assert found - listed == set(), f"add to [tool.setuptools] packages: {sorted(found - listed)}"
