@@ -1,4 +1,4 @@
-"""The null-space impedance law (math.md, properties 1, 2, 3 and 7) and the controller API.
+"""The null-space impedance law (the law of nsi_jax.law.controller) and the controller API.
 
 * Projector identities on every robot (100 random states, float64, MJX terms).
 * τ against an independent numpy implementation of the law written out below, on MuJoCo C
@@ -142,7 +142,8 @@ def np_damping(mode, K, D, inertia):
 
 
 def np_law(ref: MjRef, tgt: dict, gains: Gains, cfg: ControllerConfig, tau_limits):
-    """τ and τ − g of math.md written out in numpy with explicit inverses. Returns (τ, τ_cmd)."""
+    """τ and τ − g of the law (nsi_jax.law.controller's docstring) written out in numpy with
+    explicit inverses. Returns (τ, τ_cmd)."""
     M, J, g, q, qd = ref.M, ref.J, ref.g, ref.q, ref.qd
     n = len(q)
     Kt, Kn = np.asarray(gains.K_task, float), np.asarray(gains.K_null, float)

@@ -1,4 +1,4 @@
-"""Damping design (math.md, "Damping design"; property 7: finite gradients with repeated
+"""Damping design (nsi_jax.law.damping; finite values and gradients with repeated
 eigenvalues). Everything in float64 (autouse x64 fixture); tolerances are stated inline.
 References are numpy: the generalized eigenproblem K v = λ Λ v through L = chol(Λ) and the
 eigendecomposition of L⁻¹ K L⁻ᵀ (Q = L V, so Λ = Q Qᵀ and K = Q diag(k₀) Qᵀ).

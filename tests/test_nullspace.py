@@ -1,4 +1,5 @@
-"""Null-space bases and projectors on random matrices (math.md, properties 1, 2 and 7).
+"""Null-space bases and projectors on random matrices (null space, projector identities,
+finite values and gradients at singular and rank-deficient Jacobians).
 
 Precision tests run in float64 (x64 is on inside each test of this module). Tolerances are
 stated next to each

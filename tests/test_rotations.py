@@ -1,5 +1,6 @@
-"""Rotation errors and helpers (math.md, "Task error"; property 7: finite at zero error and
-near π). Precision tests in float64 (x64 on inside each test); tolerances are stated inline."""
+"""Rotation errors and helpers (the task error of nsi_jax.law.controller; finite values and
+gradients at zero error and near π). Precision tests in float64 (x64 on inside each test);
+tolerances are stated inline."""
 
 from __future__ import annotations
 

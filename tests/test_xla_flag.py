@@ -79,7 +79,7 @@ def test_no_warp_lines_reach_users():
 
 
 def test_flag_is_in_effect():
-    """The flag changes MJX speed by ~500x (performance.md): 842 ms vs 1.5 ms per call.
+    """The flag changes MJX speed by ~500x (measured: 842 ms vs 1.5 ms per call).
 
     Proof that it is in effect: the same kernel with the flag forced off by the user is at
     least 10x slower than with nsi_jax's default. The margin (10x against a measured ~500x)

@@ -7,7 +7,7 @@ ee_site: flange
 q0_rad: [0.0, 0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398]   # = keyframe "home"
 torque_limits_Nm: [200, 87, 87, 87, 87, 12, 12, 12]                       # = motor ctrlrange
 velocity_limits_rad_s: [1.0, 2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]
-gain_bounds:                    # Franka built-in Cartesian impedance limits (shared/design/robot_side.md)
+gain_bounds:                    # tuning range, as the built-in panda
   translational_stiffness_N_per_m: [10.0, 3000.0]
   rotational_stiffness_Nm_per_rad: [1.0, 300.0]
   nullspace_stiffness_Nm_per_rad: [0.0, 100.0]
