@@ -52,6 +52,9 @@ FIXTURES = Path(__file__).resolve().parent / "assets"
 # compiled in this process is then loaded, not compiled again, by every command-line test and
 # notebook that runs it.
 CACHE_ROOT = Path(os.environ.get("NSI_JAX_TEST_CACHE", str(ROOT / ".jax_cache")))
+# nsi_jax's own cache root for everything the suite runs (in-process command lines, their
+# subprocesses, notebook kernels): the suite's folder, never the user's ~/.cache/nsi_jax
+os.environ.setdefault("NSI_JAX_CACHE_DIR", str(CACHE_ROOT))
 jax.config.update("jax_compilation_cache_dir", str(CACHE_ROOT / "xla"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
