@@ -21,6 +21,7 @@ The package is layered; each layer imports only those above it in this list:
 - ``simulation``: episodes (scenario specs), the batched episode engine, metrics;
 - ``files`` and ``robot_formats``: the canonical gains file, simulate's reports, the
   robot-side controller families and their YAML formats;
+- ``identify``: payload, friction, damping, torque offset and delay fitted to a robot log;
 - ``cli``: the command line (``tuning`` adds ``tune`` and ``check``);
   ``benchmarks``: the comparisons behind the README's figures.
 """
@@ -72,6 +73,7 @@ _SUBMODULES = frozenset(
         "cli",
         "errors",
         "files",
+        "identify",
         "law",
         "plant",
         "robot_formats",

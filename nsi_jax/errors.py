@@ -22,3 +22,8 @@ class ConfigError(NsiJaxError, ValueError):
 class DistributedError(NsiJaxError, RuntimeError):
     """A multi-process run cannot start or go on (coordinator unreachable, a process failed);
     the message names the option (``--coordinator``, ...) and what to check."""
+
+
+class LogError(NsiJaxError, ValueError):
+    """A robot log cannot be used (missing or misnamed column, NaN, uneven time, too short);
+    the message names the column and what to do."""

@@ -84,6 +84,26 @@ def test_metrics_are_sane(results):
     )
 
 
+def test_traced_episodes_match_the_engine(panda, results):
+    """``episode_fn(trace=True)`` runs the same closed loop: its metrics and envelope are the
+    engine's for the same episodes (another batch shape, hence _assert_same's tolerance), and
+    its per-step record starts at the episode's start posture, with SPEC's sensor noise on q̇
+    only (no q noise: the measured q is the true one, bit for bit)."""
+    res = results[2]
+    eps = res.episodes._replace(noise_key=jax.random.wrap_key_data(res.episodes.noise_key))
+    run = loop.episode_fn(panda, SPEC, nsi_jax.ControllerConfig(), 10, trace=True)
+    out, tr = jax.jit(jax.vmap(run, in_axes=(None, 0)))(nsi_jax.Gains.default(panda), eps)
+    _assert_same(res, out)
+    steps, n = SPEC.timing.steps, panda.n
+    for name in tr._fields:
+        assert getattr(tr, name).shape == (N, steps, n), name
+    np.testing.assert_array_equal(tr.q[:, 0], res.episodes.q_init)
+    np.testing.assert_array_equal(tr.q_meas, tr.q)
+    noise = np.asarray(tr.qdot_meas - tr.qdot)
+    # N·T·n = 6300 draws of σ = 1e-3 rad/s: their std within ±10 % (≈ 11 standard errors)
+    assert abs(noise.std() / SPEC.sensing.qdot_noise_rad_s - 1) < 0.1
+
+
 def _raw_gains(panda, K_task):
     """Gains without validation (a tuner's raw step may produce anything)."""
     g = nsi_jax.Gains.default(panda)

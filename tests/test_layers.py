@@ -1,9 +1,9 @@
 """The package's folders are its layers: a module imports only from its own layer or those below.
 
 Order, lowest first: ``errors`` and the private loader; ``runtime``; ``plant``; ``law``;
-``simulation``; ``files``; ``robot_formats``; ``cli`` and ``benchmarks``. ``nsi_jax/__init__``
-re-exports from every layer and is not checked. Imports are read from the source (ast), so the
-test also sees imports inside functions and under ``TYPE_CHECKING``.
+``simulation``; ``files``; ``robot_formats``; ``identify``; ``cli`` and ``benchmarks``.
+``nsi_jax/__init__`` re-exports from every layer and is not checked. Imports are read from the
+source (ast), so the test also sees imports inside functions and under ``TYPE_CHECKING``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,17 @@ import pytest
 from conftest import ROOT
 
 PKG = ROOT / "nsi_jax"
-ORDER = ("errors", "_lazy", "runtime", "plant", "law", "simulation", "files", "robot_formats")
+ORDER = (
+    "errors",
+    "_lazy",
+    "runtime",
+    "plant",
+    "law",
+    "simulation",
+    "files",
+    "robot_formats",
+    "identify",
+)
 TOP = ("cli", "benchmarks")  # may import every layer, and each other
 
 

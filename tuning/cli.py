@@ -1,4 +1,5 @@
-"""The installed ``nsi-jax`` command: nsi_jax's commands plus ``tune`` and ``check``.
+"""The installed ``nsi-jax`` command: nsi_jax's commands plus ``tune``, ``check`` and
+``identify``.
 
 It lives here because ``tune`` and ``check`` need both packages and nsi_jax must never import
 tuning: :data:`EXTENSION` is what tuning adds to :func:`nsi_jax.cli.main` (its commands, the
@@ -17,12 +18,13 @@ from collections.abc import Sequence
 
 from nsi_jax import cli as base
 
-from .commands import check, tune
+from .commands import check, identify, tune
 
 
 def _commands(sub) -> None:
     tune.add_tune(sub)
     check.add_check(sub)
+    identify.add_identify(sub)
 
 
 EXTENSION = base.Extension(

@@ -232,7 +232,8 @@ def _tuning_source() -> str:
 
     from nsi_jax.runtime.digests import package_digest
 
-    untraced = ("cli.py", "run.py", "report.py")  # the command line, its steps, the reports
+    # the command line, its steps, the reports, the identification's recovery script
+    untraced = ("cli.py", "run.py", "report.py", "identify_recovery.py")
     return package_digest(
         Path(__file__).resolve().parent, skip_names=untraced, skip_dirs=("benchmarks", "commands")
     )

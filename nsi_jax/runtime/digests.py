@@ -42,10 +42,12 @@ def package_digest(pkg: Path, skip_names: tuple[str, ...] = (), skip_dirs=()) ->
 
 def _source_digest_now() -> str:
     """sha256 of nsi_jax's Python source files (names and contents), except those that no
-    traced program runs: the command line (``cli/``), the benchmarks (``benchmarks/``) and the
-    reports (``report.py``)."""
+    stored program runs: the command line (``cli/``), the benchmarks (``benchmarks/``), the
+    identification (``identify/``: its programs are not stored) and the reports
+    (``report.py``)."""
     pkg = Path(__file__).resolve().parents[1]  # nsi_jax/
-    return package_digest(pkg, skip_names=("report.py",), skip_dirs=("cli", "benchmarks"))
+    skip_dirs = ("cli", "benchmarks", "identify")
+    return package_digest(pkg, skip_names=("report.py",), skip_dirs=skip_dirs)
 
 
 _SOURCE_DIGEST = _source_digest_now()

@@ -14,7 +14,8 @@ what one episode's draw fixes before the first step (its plant, held pose, push 
 4. :func:`freeze`: a diverged (or finished) episode keeps its state.
 
 A window of ``decimate`` steps is one inner scan (:func:`window`) whose maximum error is one
-sample of the envelope; :func:`run_episode` scans the windows and finalizes the metrics.
+sample of the envelope; :func:`run_episode` scans the windows and finalizes the metrics. A
+traced episode (``trace=True``, static) also returns each step's :class:`StepTrace`.
 """
 
 from __future__ import annotations
@@ -60,6 +61,23 @@ class EpisodeOutput(NamedTuple):
 
     metrics: metrics.EpisodeMetrics
     envelope: jax.Array
+
+
+class StepTrace(NamedTuple):
+    """One control step of a traced episode (:func:`episode_fn` with ``trace=True``).
+
+    q_meas, qdot_meas: (n,) what the controller read (noisy) [rad, rad/s]; tau_cmd: (n,) the
+    law's torque at this step, before the delay line [Nm] (nominal gravity included when the
+    controller compensates it); g_nominal: (n,) the nominal gravity torque at the true state
+    [Nm]; q, qdot: (n,) the true state [rad, rad/s].
+    """
+
+    q_meas: jax.Array
+    qdot_meas: jax.Array
+    tau_cmd: jax.Array
+    g_nominal: jax.Array
+    q: jax.Array
+    qdot: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,10 +273,11 @@ def sense(
 
 
 class Action(NamedTuple):
-    """One step's command: the law's new state, the torque leaving the delay line [Nm], the
-    updated delay line, and the physics data after the step."""
+    """One step's command: the law's new state, its torque entering the delay line [Nm], the
+    torque leaving it [Nm], the updated delay line, and the physics data after the step."""
 
     cs: ControllerState
+    tau_law: jax.Array
     tau_applied: jax.Array
     buf: jax.Array
     d_new: mjx.Data
@@ -287,7 +306,7 @@ def act(
     tau_plant = scenario.plant_torque(st.spec, ep, tau_applied, t.qdot)
     xfrc = scenario.external_xfrc(st.robot, st.spec, d, ep, step)
     d_new = physics.advance(m, d, tau_plant, xfrc, st.spec.timing.substeps)
-    return Action(cs_new, tau_applied, buf, d_new)
+    return Action(cs_new, tau, tau_applied, buf, d_new)
 
 
 class Accounted(NamedTuple):
@@ -372,9 +391,11 @@ def control_step(
     setup: EpisodeSetup,
     carry: Carry,
     step: jax.Array,
-) -> tuple[Carry, jax.Array]:
+    trace: bool = False,
+) -> tuple[Carry, jax.Array | tuple[jax.Array, StepTrace]]:
     """One control step of one episode: (next carry, (2,) envelope sample |e_p| [m], |e_R|
-    [rad], zero where the step is not counted)."""
+    [rad], zero where the step is not counted); with ``trace`` (static) the sample and the
+    step's :class:`StepTrace`."""
     valid = (step < st.steps) & ~carry.bad
     d = physics.prepare(setup.m, st.robot.data_template.replace(**carry.state))
     t, tm = sense(st, setup.m, d, ep, step)
@@ -382,20 +403,30 @@ def control_step(
     a = act(st, gains, ep, setup.m, d, sensed, carry, step)
     b = account(st, setup, ep, sensed, a, carry, valid, step)
     carry = freeze(st, carry, a, b, step)
-    return carry, jnp.where(b.counted, jnp.stack(b.norms), 0.0)
+    env = jnp.where(b.counted, jnp.stack(b.norms), 0.0)
+    if trace:
+        return carry, (env, StepTrace(tm.q, tm.qdot, a.tau_law, t.g, t.q, t.qdot))
+    return carry, env
 
 
 def window(
-    st: EpisodeStatics, step_fn: Callable, carry: Carry, j: jax.Array
-) -> tuple[Carry, jax.Array]:
-    """Window ``j``: ``decimate`` control steps; (carry, their maximum envelope sample)."""
+    st: EpisodeStatics, step_fn: Callable, carry: Carry, j: jax.Array, trace: bool = False
+) -> tuple[Carry, jax.Array | tuple[jax.Array, StepTrace]]:
+    """Window ``j``: ``decimate`` control steps; (carry, their maximum envelope sample), with
+    ``trace`` (static) (carry, (that sample, the steps' StepTrace (decimate, ...)))."""
     steps = j * st.decimate + jnp.arange(st.decimate, dtype=jnp.int32)
     carry, env = jax.lax.scan(step_fn, carry, steps)
+    if trace:
+        env, recorded = env
+        return carry, (jnp.max(env, axis=0), recorded)
     return carry, jnp.max(env, axis=0)
 
 
-def run_episode(st: EpisodeStatics, remat: Remat, gains: Gains, ep: Episodes) -> EpisodeOutput:
-    """Episode ``ep`` under ``gains``: the windows' scan, then the metrics.
+def run_episode(
+    st: EpisodeStatics, remat: Remat, gains: Gains, ep: Episodes, trace: bool = False
+) -> EpisodeOutput | tuple[EpisodeOutput, StepTrace]:
+    """Episode ``ep`` under ``gains``: the windows' scan, then the metrics; with ``trace``
+    (static) also the per-step :class:`StepTrace` (T, ...).
 
     "step": the backward pass recomputes each step from its carry; "window": it recomputes a
     window keeping one carry per step, and each step from that. Both sit in a scan body,
@@ -404,14 +435,17 @@ def run_episode(st: EpisodeStatics, remat: Remat, gains: Gains, ep: Episodes) ->
     """
     setup, state0, g0 = episode_setup(st, ep)
     remat_fn = functools.partial(jax.checkpoint, prevent_cse=False)
-    step_fn = functools.partial(control_step, st, gains, ep, setup)
+    step_fn = functools.partial(control_step, st, gains, ep, setup, trace=trace)
     if remat != "none":
         step_fn = remat_fn(step_fn)
-    window_fn = functools.partial(window, st, step_fn)
+    window_fn = functools.partial(window, st, step_fn, trace=trace)
     if remat == "window":
         window_fn = remat_fn(window_fn)
     carry0 = per_episode(initial_carry(st.robot, st.spec, state0, g0), ep.q_init, gains)
     carry, env = jax.lax.scan(window_fn, carry0, jnp.arange(st.windows, dtype=jnp.int32))
+    if trace:  # (windows, decimate, ...) -> (T, ...): the last window runs past the end
+        env, recorded = env
+        recorded = jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[: st.steps], recorded)
     out = metrics.finalize(
         carry.acc,
         st.dt_s,
@@ -421,6 +455,8 @@ def run_episode(st: EpisodeStatics, remat: Remat, gains: Gains, ep: Episodes) ->
         carry.bad_step,
         total_steps=st.steps,
     )
+    if trace:
+        return EpisodeOutput(metrics=out, envelope=env), recorded
     return EpisodeOutput(metrics=out, envelope=env)
 
 
@@ -430,8 +466,12 @@ def episode_fn(
     config: ControllerConfig,
     decimate: int,
     remat: Remat = "none",
+    trace: bool = False,
 ) -> Callable[[Gains, Episodes], EpisodeOutput]:
     """The pure function simulating ONE episode (vmap it). Static: robot, spec, config.
+
+    ``trace``: also return the per-step :class:`StepTrace` (T, ...) as ``(output, trace)``,
+    for short runs that record a robot log (memory grows with the steps).
 
     ``remat``, for reverse-mode gradients (see :data:`REMAT_MODES`):
 
@@ -453,4 +493,5 @@ def episode_fn(
     """
     if remat not in REMAT_MODES:
         raise ConfigError(f"remat: one of {REMAT_MODES}, got {remat!r}")
-    return functools.partial(run_episode, episode_statics(robot, spec, config, decimate), remat)
+    statics = episode_statics(robot, spec, config, decimate)
+    return functools.partial(run_episode, statics, remat, trace=trace)
