@@ -525,7 +525,7 @@ def _numeric_options(command: str) -> list[tuple[str, type]]:
     return out
 
 
-@pytest.mark.parametrize("command", ["simulate", "tune", "check"])
+@pytest.mark.parametrize("command", ["simulate", "tune", "check", "identify"])
 def test_fuzz_numeric_options(tmp_path, capsys, trapped, command):
     """Text, NaN and infinities for every numeric option: refused in one line naming it (an
     int option refuses all four at parse time; a float option must refuse them itself)."""
@@ -535,6 +535,7 @@ def test_fuzz_numeric_options(tmp_path, capsys, trapped, command):
         "simulate": ["simulate", *NO_SLOW, "--episodes", "2", "--out", str(fz.work / "run")],
         "tune": ["tune", *NO_SLOW, "--out", str(fz.work / "run")],
         "check": ["check", str(good), "--no-cache"],
+        "identify": ["identify", str(good), "--out", str(fz.work / "run")],
     }[command]
     options = _numeric_options(command)
     assert len(options) >= 3, options  # the walk found the parser's options

@@ -76,7 +76,7 @@ def compare(result: dict, truth, moved: np.ndarray, nominal_damping: np.ndarray)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("--robot", default="panda")
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=1, help="hidden parameters' seed (1)")
