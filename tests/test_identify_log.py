@@ -121,3 +121,27 @@ def test_bag_round_trip_and_its_errors(tmp_path):
         read_bag(bag, robot, joint_names=["x", *names[1:]])
     with pytest.raises(LogError, match="exists"):
         write_bag(log, bag, names)
+
+
+def test_identify_help_imports_no_numpy():
+    """The command's parser is built before numpy and jax start (the option names live in
+    nsi_jax/identify/names.py): ``nsi-jax identify --help`` imports none of the heavy
+    packages."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys\nfrom tuning.cli import main\ntry:\n    main(['identify', '--help'])\n"
+        "except SystemExit as e:\n    code = e.code\n"
+        "heavy = {'numpy', 'jax', 'mujoco', 'scipy', 'matplotlib', 'rosbags'}\n"
+        "print('RESULT ' + json.dumps({'code': code, "
+        "'heavy': sorted({m.split('.')[0] for m in sys.modules} & heavy)}))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    line = next((ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    assert line is not None, p.stderr[-2000:]
+    assert json.loads(line[len("RESULT ") :]) == {"code": 0, "heavy": []}
+    assert "--max-windows" in p.stdout
