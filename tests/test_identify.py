@@ -47,9 +47,8 @@ def truth(robot):
     )
 
 
-# the tuning scenario without its sensor noise: with it, the delay comes out one or two steps
-# long (the controller's reaction to the noise of a window's logged start state, replayed
-# later, cancels part of that start error; see the recovery script's figures)
+# the tuning scenario without its sensor noise: a log of 1.2 s singles out the delay only
+# without it (test_noisy_short_log_keeps_the_true_delay_plausible has the noise)
 NOISELESS = DEFAULT_SPEC.replace(
     sensing=dataclasses.replace(DEFAULT_SPEC.sensing, q_noise_rad=0.0, qdot_noise_rad_s=0.0)
 )
@@ -116,6 +115,25 @@ def test_recovers_payload_friction_and_delay(robot, log, truth, run):
     )
 
 
+def test_noisy_short_log_keeps_the_true_delay_plausible(robot):
+    # With the sensor noise, a 1.2 s log cannot single out the delay, but the true one must be
+    # among those reported plausible, and the spec then draws from their range. Starting each
+    # window at its logged sample (start offsets pinned, start_prior 1e-3) instead reports
+    # delay 0 alone here (truth 2, seed 3: checked when this test was written): the noise the
+    # controller damped in that sample is replayed against the noise itself.
+    n = robot.n
+    truth = Truth(0.8, (0.0, 0.0, 0.0), (0.4,) * n, (1.0,) * n, (0.0,) * n, delay_steps=2)
+    noisy = make_log(robot, truth, DEFAULT_SPEC, duration_s=1.2, seed=3)
+    result = fit.identify(robot, noisy, Unknowns(free=FREE, delay_steps=(0, 2)), OPTIONS)
+    assert truth.delay_steps in result.delay_plausible
+    assert result.delay_steps in result.delay_plausible
+    assert result.delay_status == (
+        "identified" if len(result.delay_plausible) == 1 else "not identifiable"
+    )
+    # the payload is still found (5 % of 0.8 kg)
+    assert abs(result.value("payload_mass_kg") - truth.payload_mass_kg) < 0.04
+
+
 def test_uncertainty_is_finite_on_a_noiseless_or_singular_problem():
     # zero residuals (a noiseless log) and a parameter the data does not touch (a zero column)
     H = np.diag([4.0, 0.0])
@@ -145,7 +163,9 @@ def test_command_writes_a_spec_that_simulate_and_tune_load(robot, run):
     lo, hi = spec.randomization.payload_mass_kg
     assert lo == pytest.approx(mass["value"] - mass["std"])
     assert hi == pytest.approx(mass["value"] + mass["std"])
-    assert spec.sensing.delay_steps == (result["delay_steps"],) * 2
+    plausible = result["delay_plausible"]
+    assert result["delay_steps"] in plausible
+    assert spec.sensing.delay_steps == (min(plausible), max(plausible))
     # what was not fitted is the tuning scenario's
     assert spec.randomization.joint_damping_scale == DEFAULT_SPEC.randomization.joint_damping_scale
     rest = dict(randomization=DEFAULT_SPEC.randomization, sensing=DEFAULT_SPEC.sensing)

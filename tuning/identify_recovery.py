@@ -8,8 +8,8 @@ tuning on the identified spec vs the default one.
    frozen), records a log with :func:`~nsi_jax.identify.synthetic.make_log` (the default
    tuning scenario: its gains, a push a second, its sensor noise) and writes it as CSV and as a
    ROS 2 bag;
-2. runs ``nsi-jax identify`` on the CSV twice in this process (cold, then warm) and once on the
-   bag, and prints each estimate next to the truth with the issue's tolerance;
+2. runs ``nsi-jax identify`` on the CSV (cold), then on the bag in the same process (warm: its
+   programs compiled), and prints each estimate next to the truth with the issue's tolerance;
 3. with ``--tune``: tunes on the identified spec and on the default spec
    (``nsi-jax tune``) and evaluates both tuned gains on held-out episodes drawn with the true
    parameters (:func:`true_spec`), printing each held-out loss.
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=1, help="hidden parameters' seed (1)")
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--max-windows", type=int, default=400)
+    ap.add_argument("--max-windows", type=int, default=200)
     ap.add_argument("--tune", action="store_true", help="also tune and evaluate (slow)")
     ap.add_argument("--tune-steps", type=int, default=20)
     ap.add_argument("--tune-batch", type=int, default=16)
@@ -112,16 +112,15 @@ def main(argv=None) -> int:
     print("joints that moved (|q̇| > 0.1 rad/s):", np.flatnonzero(moved) + 1)
     common = ["--robot", args.robot, "--max-windows", str(args.max_windows)]
     damping = np.asarray(robot.mj_model.dof_damping, np.float64)
-    for label, src in (("csv cold", csv), ("bag", bag), ("csv warm", csv)):
+    for label, src in (("csv cold", csv), ("bag warm", bag)):
         dest = out / label.replace(" ", "_")
         t0 = time.perf_counter()
         assert cli(["identify", str(src), "--out", str(dest), *common]) == 0
         wall = time.perf_counter() - t0
         print(f"identify ({label}): {wall:.1f} s wall")
-        if label != "csv warm":
-            result = json.loads((dest / "identify.json").read_text())
-            print(f"--- recovery ({label}) ---")
-            print("\n".join(compare(result, truth, moved, damping)), flush=True)
+        result = json.loads((dest / "identify.json").read_text())
+        print(f"--- recovery ({label}) ---")
+        print("\n".join(compare(result, truth, moved, damping)), flush=True)
     if args.tune:
         _tune_and_evaluate(args, out, robot, truth, cli)
     return 0

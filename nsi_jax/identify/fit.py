@@ -1,29 +1,38 @@
 """Levenberg-Marquardt on the window residuals; delay search; uncertainty; identifiability.
 
-The cost is ``Σ_w ‖r_w(z)‖² + ‖z‖²``: the scaled residuals of the kept windows
-(:func:`~nsi_jax.identify.replay.window_residuals`) and the N(0, 1) prior of the normalised
-free parameters z (:mod:`~nsi_jax.identify.unknowns`). One jitted program gives, for a chunk of
-windows, JᵀJ, each window's gradient J_wᵀ r_w and cost (``jax.jacfwd`` through the rollouts,
-vmapped over windows); the P×P steps are solved on the host (Cholesky, float64).
+The cost is ``Σ_w (‖r_w(z, u_w)‖² + ‖u_w‖² / k²) + ‖z‖²``: the scaled residuals of the kept
+windows (:func:`~nsi_jax.identify.replay.window_residuals`), each window's start offset u_w
+(2n,) with a weak prior (``k = start_prior``: k residual scales), and the N(0, 1) prior of the
+normalised free parameters z (:mod:`~nsi_jax.identify.unknowns`). One jitted program gives, for
+a chunk of windows, the Jacobians in z and u_w (``jax.jacfwd`` through the rollouts, vmapped over
+windows) and eliminates each window's u_w on the spot (a Schur complement per window, as in
+bundle adjustment): the reduced normal matrix of z, each window's reduced gradient and cost, and
+what the u_w step is given the z step. The P×P steps are solved on the host (Cholesky,
+float64); every u_w takes its Gauss-Newton step with them.
 
 Windows that the model cannot explain (an unlogged push, a contact) are rejected: after a fit,
 a window whose cost exceeds ``reject_factor`` times the median is dropped with its two
 neighbours, and the fit repeated.
 
-The delay is an integer: every delay of the range is fitted on the same kept windows, and the
-one of lowest cost wins.
+The delay is an integer: each delay of the range is fitted on the same windows, and a window
+counts in the comparison only where it is kept under every delay (a window rejected under one
+delay alone would tilt the comparison towards that delay). The delay of lowest cost wins; every
+delay whose cost is within ``delay_evidence`` (in units of s², a likelihood-ratio statistic)
+is reported as plausible, and the delay is "identified" only when no other is.
 
-Uncertainty: with s² = data cost / (residuals − parameters) (the noise level relative to the
-scales), the posterior precision of z is H = JᵀJ / s² + I. A parameter whose curvature std
-sqrt((H⁻¹)_ii) (a triangular solve, no inverse) exceeds ``identifiable_ratio`` of its prior
-std is reported "not identifiable": the log, not the prior, must set it. The reported std is
-the larger of that and the window-clustered (sandwich) std H⁻¹ (Σ_w g_w g_wᵀ / s⁴) H⁻¹, which
-allows the residuals within a window to be correlated (they share the start state's noise).
+Uncertainty: with s² = data cost / (residuals − parameters − start offsets) (the noise level
+relative to the scales), the posterior precision of z is H = JᵀJ / s² + I with the start
+offsets eliminated. A parameter whose curvature std sqrt((H⁻¹)_ii) (a triangular solve, no
+inverse) exceeds ``identifiable_ratio`` of its prior std is reported "not identifiable": the
+log, not the prior, must set it. The reported std is the larger of that and the
+window-clustered (sandwich) std H⁻¹ (Σ_w g_w g_wᵀ / s⁴) H⁻¹, which allows the residuals within
+a window to be correlated.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,14 +55,18 @@ class FitOptions:
     log); chunk: windows per compiled call; max_iterations: LM iterations per fit;
     reject_factor: a window costing more than this times the median is dropped;
     identifiable_ratio: curvature std / prior std above which a parameter is not
-    identifiable; scales: the residual scales."""
+    identifiable; start_prior: prior std of each window's start offset [residual scales];
+    delay_evidence: cost difference [s²] within which another delay is plausible; scales: the
+    residual scales."""
 
     window_steps: int = 50
-    max_windows: int = 400
+    max_windows: int = 200
     chunk: int = 64
     max_iterations: int = 12
     reject_factor: float = 5.0
     identifiable_ratio: float = 0.5
+    start_prior: float = 10.0
+    delay_evidence: float = 10.0
     scales: Scales = Scales()
 
 
@@ -63,9 +76,12 @@ class Identification:
 
     x, std: (P_all,) estimates and their std over the full layout (frozen: prior mean, std 0);
     status: per entry "identified", "not identifiable" or "frozen"; delay_steps: the delay
-    chosen; delay_cost: cost of each delay tried; starts: window start samples; kept: which
-    were used; rms_qdot_rad_s, rms_q_rad: residual RMS over the kept windows (and
-    rms_qdot_prior_rad_s: at the prior mean); noise_ratio: s; iterations: LM iterations run.
+    chosen; delay_plausible: every delay the log cannot tell from it (itself included);
+    delay_cost: cost of each delay tried over the windows all delays keep; starts: window start
+    samples; start_offsets: (windows, 2n) each window's fitted start offset [residual scales];
+    kept: which windows were used; rms_qdot_rad_s, rms_q_rad: residual RMS over the kept windows
+    (and rms_qdot_prior_rad_s: at the prior mean, from the logged start samples); noise_ratio:
+    s; iterations: LM iterations run.
     """
 
     layout: Layout
@@ -73,8 +89,10 @@ class Identification:
     std: np.ndarray
     status: tuple[str, ...]
     delay_steps: int
+    delay_plausible: tuple[int, ...]
     delay_cost: dict[int, float]
     starts: np.ndarray
+    start_offsets: np.ndarray
     kept: np.ndarray
     rms_qdot_rad_s: float
     rms_q_rad: float
@@ -87,39 +105,82 @@ class Identification:
     def value(self, name: str) -> float:
         return float(self.x[self.layout.names.index(name)])
 
+    @property
+    def delay_status(self) -> str:
+        return "identified" if len(self.delay_plausible) == 1 else "not identifiable"
+
+
+class Reduced(NamedTuple):
+    """One chunk's normal equations with the start offsets eliminated (B windows, P free
+    parameters, S = 2n start entries): H (P, P) summed over windows; g (B, P) each window's
+    reduced gradient; cost (B,) each window's cost (data and start prior); U_of_z (B, S, P)
+    and u_step (B, S): the start offsets' Gauss-Newton step is −(u_step + U_of_z Δz)."""
+
+    H: jax.Array
+    g: jax.Array
+    cost: jax.Array
+    U_of_z: jax.Array
+    u_step: jax.Array
+
+
+def _eliminate_start(Jz, Ju, r, u, start_prior: float):
+    """One window's reduced normal terms (module docstring): the Schur complement of its
+    start block SᵀS + I/k² (2n × 2n, Cholesky)."""
+    k2 = start_prior**2
+    A = Ju.T @ Ju + jnp.eye(u.shape[0], dtype=Ju.dtype) / k2
+    Hzu = Jz.T @ Ju
+    factor = jax.scipy.linalg.cho_factor(A)
+    U_of_z = jax.scipy.linalg.cho_solve(factor, Hzu.T)  # A⁻¹ H_uz (2n, P)
+    u_step = jax.scipy.linalg.cho_solve(factor, Ju.T @ r + u / k2)  # A⁻¹ g_u
+    H = Jz.T @ Jz - Hzu @ U_of_z
+    g = Jz.T @ r - Hzu @ u_step
+    return H, g, r @ r + u @ u / k2, U_of_z, u_step
+
 
 @program_builder(maxsize=8)
-def programs(robot: Robot, dt_s: float, scales: Scales, free: tuple[int, ...]):
-    """(normal equations, residuals) jitted programs for the free entries ``free``."""
+def programs(robot: Robot, dt_s: float, scales: Scales, free: tuple[int, ...], start_prior: float):
+    """(reduced normal equations, residuals) jitted programs for the free entries ``free``."""
     idx = np.asarray(free, np.int64)
+    P = len(free)
 
-    def residuals(z, mean, std, w: Windows):
-        x = mean + jnp.zeros_like(mean).at[idx].set(std[idx] * z)
-        return replay.window_residuals(robot, dt_s, scales, x, w)
+    def physical(z, mean, std):
+        return mean + jnp.zeros_like(mean).at[idx].set(std[idx] * z)
 
-    def normal(z, mean, std, w: Windows):
-        f = lambda z_: (residuals(z_, mean, std, w),) * 2  # noqa: E731
-        J, r = jax.jacfwd(f, has_aux=True)(z)  # (B, R, P), (B, R)
-        g = jnp.einsum("brp,br->bp", J, r)
-        return jnp.einsum("brp,brq->pq", J, J), g, jnp.sum(r * r, axis=1)
+    def residuals(z, mean, std, u, w: Windows):
+        return replay.window_residuals(robot, dt_s, scales, physical(z, mean, std), u, w)
+
+    def normal(z, mean, std, u, w: Windows) -> Reduced:
+        def one(u_b, q0, qd0, tau, q, qd, weight):
+            def f(v):
+                x = physical(v[:P], mean, std)
+                r = replay.residuals_one(robot, dt_s, scales, x, v[P:], q0, qd0, tau, q, qd)
+                r = r * jnp.sqrt(weight)
+                return r, r
+
+            J, r = jax.jacfwd(f, has_aux=True)(jnp.concatenate([z, u_b]))
+            return _eliminate_start(J[:, :P], J[:, P:], r, u_b, start_prior)
+
+        H, g, cost, U_of_z, u_step = jax.vmap(one)(u, *w)
+        return Reduced(jnp.sum(H, axis=0), g, cost, U_of_z, u_step)
 
     return program_jit(normal), program_jit(residuals)
 
 
 class _Problem:
-    """The windows of one delay, in chunks, and the programs that evaluate them."""
+    """The windows of one delay, in chunks, and the programs that evaluate them. Start
+    offsets ``U`` are (windows, 2n) host arrays."""
 
     def __init__(self, robot, log: RobotLog, lay: Layout, options: FitOptions, starts, delay):
         self.lay, self.options = lay, options
         self.normal_fn, self.residual_fn = programs(
-            robot, log.dt_s, options.scales, tuple(int(i) for i in lay.free)
+            robot, log.dt_s, options.scales, tuple(int(i) for i in lay.free), options.start_prior
         )
         tau = replay.applied_torque(robot, log, delay)
         w = replay.make_windows(log, tau, starts, options.window_steps)
         B = options.chunk
         pad = -len(starts) % B
         w = Windows(*(np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in w))
-        self.count = len(starts)
+        self.count, self.n = len(starts), robot.n
         dtype = robot.dtype
         self.chunks = [
             Windows(*(jnp.asarray(a[i : i + B], dtype) for a in w)) for i in range(0, len(w.q0), B)
@@ -128,56 +189,72 @@ class _Problem:
         self.std = jnp.asarray(lay.std, dtype)
         self.dtype = dtype
 
-    def _weighted(self, kept: np.ndarray):
+    def _calls(self, z, U, kept):
+        """(z, mean, std, u, windows) of each chunk, ``kept`` as the windows' weights."""
         B = self.options.chunk
-        k = np.concatenate([kept, np.zeros(-len(kept) % B, bool)]).astype(np.float64)
-        return [
-            c._replace(weight=jnp.asarray(k[i * B : (i + 1) * B], self.dtype))
-            for i, c in enumerate(self.chunks)
-        ]
-
-    def normal(self, z, kept):
+        pad = -self.count % B
+        k = np.concatenate([kept, np.zeros(pad, bool)]).astype(np.float64)
+        U = np.concatenate([U, np.zeros((pad, U.shape[1]))])
         zj = jnp.asarray(z, self.dtype)
-        outs = [self.normal_fn(zj, self.mean, self.std, c) for c in self._weighted(kept)]
-        H = sum(np.asarray(o[0], np.float64) for o in outs)
-        G = np.concatenate([np.asarray(o[1], np.float64) for o in outs])[: self.count]
-        cost = np.concatenate([np.asarray(o[2], np.float64) for o in outs])[: self.count]
-        return H, G, cost
+        for i, c in enumerate(self.chunks):
+            sl = slice(i * B, (i + 1) * B)
+            w = c._replace(weight=jnp.asarray(k[sl], self.dtype))
+            yield zj, self.mean, self.std, jnp.asarray(U[sl], self.dtype), w
 
-    def residuals(self, z, kept=None):
+    def normal(self, z, U, kept) -> Reduced:
+        """The reduced normal equations over all windows (numpy, float64)."""
+        outs = [self.normal_fn(*a) for a in self._calls(z, U, kept)]
+        H = sum(np.asarray(o.H, np.float64) for o in outs)
+        rest = (
+            np.concatenate([np.asarray(getattr(o, f), np.float64) for o in outs])[: self.count]
+            for f in ("g", "cost", "U_of_z", "u_step")
+        )
+        return Reduced(H, *rest)
+
+    def residuals(self, z, U, kept=None):
         kept = np.ones(self.count, bool) if kept is None else kept
-        zj = jnp.asarray(z, self.dtype)
-        r = [self.residual_fn(zj, self.mean, self.std, c) for c in self._weighted(kept)]
+        r = [self.residual_fn(*a) for a in self._calls(z, U, kept)]
         return np.concatenate([np.asarray(a, np.float64) for a in r])[: self.count]
 
-    def window_cost(self, z, kept=None):
-        return np.sum(self.residuals(z, kept) ** 2, axis=1)
+    def window_cost(self, z, U, kept=None):
+        """(windows,) data cost plus the start prior of each window."""
+        k2 = self.options.start_prior**2
+        return np.sum(self.residuals(z, U, kept) ** 2, axis=1) + np.sum(U * U, axis=1) / k2
 
 
-def _lm(problem: _Problem, z, kept, max_iterations: int, tol: float = 1e-4):
-    """Levenberg-Marquardt from ``z`` on the ``kept`` windows; (z, total cost, iterations)."""
+class Fit(NamedTuple):
+    z: np.ndarray
+    U: np.ndarray
+    cost: float
+    iterations: int
+
+
+def _lm(problem: _Problem, z, U, kept, max_iterations: int, tol: float = 1e-4) -> Fit:
+    """Levenberg-Marquardt from ``(z, U)`` on the ``kept`` windows: damping on the z step,
+    the start offsets' Gauss-Newton step given it."""
     lower = problem.lay.z_lower()
-    H, G, cost_w = problem.normal(z, kept)
-    cost = float(cost_w.sum() + z @ z)
+    red = problem.normal(z, U, kept)
+    cost = float(red.cost[kept].sum() + z @ z)
     lam, it = 1e-3, 0
     while it < max_iterations:
         it += 1
-        A = H + np.eye(len(z))
-        g = G.sum(0) + z
+        A = red.H + np.eye(len(z))
+        g = red.g[kept].sum(0) + z
         step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(A + lam * np.diag(np.diag(A))), g)
         z_new = np.maximum(z - step, lower)
-        cost_new = float(problem.window_cost(z_new, kept).sum() + z_new @ z_new)
+        U_new = U - red.u_step - red.U_of_z @ (z_new - z)
+        cost_new = float(problem.window_cost(z_new, U_new, kept)[kept].sum() + z_new @ z_new)
         if cost_new < cost:
             done = cost - cost_new < tol * cost
-            z, cost, lam = z_new, cost_new, max(lam / 3, 1e-7)
+            z, U, cost, lam = z_new, U_new, cost_new, max(lam / 3, 1e-7)
             if done:
                 break
-            H, G, cost_w = problem.normal(z, kept)
+            red = problem.normal(z, U, kept)
         else:
             lam *= 4
             if lam > 1e6:
                 break
-    return z, cost, it
+    return Fit(z, U, cost, it)
 
 
 def _reject(cost_w: np.ndarray, factor: float) -> np.ndarray:
@@ -187,12 +264,9 @@ def _reject(cost_w: np.ndarray, factor: float) -> np.ndarray:
     return ok & np.concatenate([[True], ok[:-1]]) & np.concatenate([ok[1:], [True]])
 
 
-def identify(
-    robot: Robot, log: RobotLog, unknowns: Unknowns = Unknowns(), options: FitOptions = FitOptions()
-) -> Identification:
-    """Fit ``unknowns`` to ``log`` (checked, see :mod:`~nsi_jax.identify.log`)."""
-    lay = layout(unknowns, robot.n)
-    lo, hi = unknowns.delay_steps
+def _windows(log: RobotLog, unknowns: Unknowns, options: FitOptions) -> np.ndarray:
+    """Window start samples; a typed error when fewer than 4 windows fit in the log."""
+    hi = unknowns.delay_steps[1]
     W = options.window_steps
     starts = replay.window_starts(len(log), W, max(hi, 2), options.max_windows)
     if len(starts) < 4:
@@ -201,46 +275,77 @@ def identify(
             f"log: {len(log) * log.dt_s:.3g} s is too short for 4 windows of {W} steps; "
             f"record at least {need:.3g} s"
         )
-    problems = {d: _Problem(robot, log, lay, options, starts, d) for d in range(lo, hi + 1)}
-    z = np.zeros(len(lay.free))
-    kept = np.ones(len(starts), bool)
-    first = problems[(lo + hi) // 2]
-    rms_prior = _rms(first.residuals(z, kept), W, robot.n, options.scales)[0]
+    return starts
+
+
+def _first_fit(problem: _Problem, P: int, S: int, options: FitOptions):
+    """Fit at one delay from the prior, drop the windows the model cannot explain, fit again:
+    (fit, kept, iterations)."""
+    fit = Fit(np.zeros(P), np.zeros((problem.count, S)), np.inf, 0)
+    kept = np.ones(problem.count, bool)
     iterations = 0
-    for _ in range(2):  # fit, drop the windows the model cannot explain, fit again
-        z, _, it = _lm(first, z, kept, options.max_iterations)
-        iterations += it
-        kept = _reject(first.window_cost(z), options.reject_factor)
-    fits = {}
-    for d, prob in problems.items():  # warm-started from the first fit: a few iterations
-        zd, cost, it = _lm(prob, z, kept, max(3, options.max_iterations // 3))
-        fits[d] = (zd, cost)
-        iterations += it
-    delay = min(fits, key=lambda d: fits[d][1])
+    for _ in range(2):
+        fit = _lm(problem, fit.z, fit.U, kept, options.max_iterations)
+        iterations += fit.iterations
+        kept = _reject(problem.window_cost(fit.z, fit.U), options.reject_factor)
+    return fit, kept, iterations
+
+
+def _delay_search(problems: dict, start: Fit, kept, options: FitOptions):
+    """Each delay refitted from ``start``; (fits, windows every delay keeps, costs over
+    them, iterations)."""
+    fits = {
+        d: _lm(p, start.z, start.U, kept, max(3, options.max_iterations // 3))
+        for d, p in problems.items()
+    }
+    common = kept.copy()
+    per_window = {}
+    for d, p in problems.items():
+        per_window[d] = p.window_cost(fits[d].z, fits[d].U)
+        common &= _reject(per_window[d], options.reject_factor)
+    costs = {d: float(per_window[d][common].sum() + fits[d].z @ fits[d].z) for d in problems}
+    return fits, common, costs, sum(f.iterations for f in fits.values())
+
+
+def identify(
+    robot: Robot, log: RobotLog, unknowns: Unknowns = Unknowns(), options: FitOptions = FitOptions()
+) -> Identification:
+    """Fit ``unknowns`` to ``log`` (checked, see :mod:`~nsi_jax.identify.log`)."""
+    lay = layout(unknowns, robot.n)
+    lo, hi = unknowns.delay_steps
+    W, n, P = options.window_steps, robot.n, len(lay.free)
+    starts = _windows(log, unknowns, options)
+    problems = {d: _Problem(robot, log, lay, options, starts, d) for d in range(lo, hi + 1)}
+    first = problems[(lo + hi) // 2]
+    U0 = np.zeros((len(starts), 2 * n))
+    rms_prior = _rms(first.residuals(np.zeros(P), U0), W, n, options.scales)[0]
+    start, kept, iterations = _first_fit(first, P, 2 * n, options)
+    fits, kept, costs, it = _delay_search(problems, start, kept, options)
+    delay = min(costs, key=costs.get)
     best = problems[delay]
-    z = fits[delay][0]
-    kept = _reject(best.window_cost(z), options.reject_factor)
-    z, _, it = _lm(best, z, kept, options.max_iterations)
-    iterations += it
-    H, G, cost_w = best.normal(z, kept)
-    std_z, curv_z, s = _uncertainty(
-        H, G, float(cost_w[kept].sum()), int(kept.sum()) * W * 2 * robot.n
-    )
-    x = lay.x_of(z)
+    fit = _lm(best, fits[delay].z, fits[delay].U, kept, options.max_iterations)
+    iterations += it + fit.iterations
+    red = best.normal(fit.z, fit.U, kept)
+    # degrees of freedom: every kept window's residuals less its own start offsets
+    dof = int(kept.sum()) * (W * 2 * n - 2 * n)
+    std_z, curv_z, s = _uncertainty(red.H, red.g[kept], float(red.cost[kept].sum()), dof)
+    plausible = tuple(d for d in costs if costs[d] - costs[delay] < options.delay_evidence * s * s)
     std = np.zeros(lay.size)
     std[lay.free] = std_z * lay.std[lay.free]
     status = ["frozen"] * lay.size
     for k, i in enumerate(lay.free):
         status[i] = "identified" if curv_z[k] <= options.identifiable_ratio else "not identifiable"
-    rms_qdot, rms_q = _rms(best.residuals(z, kept)[kept], W, robot.n, options.scales)
+    rms_qdot, rms_q = _rms(best.residuals(fit.z, fit.U, kept)[kept], W, n, options.scales)
     return Identification(
         layout=lay,
-        x=x,
+        x=lay.x_of(fit.z),
         std=std,
         status=tuple(status),
         delay_steps=delay,
-        delay_cost={d: c for d, (_, c) in fits.items()},
+        delay_plausible=plausible,
+        delay_cost=costs,
         starts=starts,
+        start_offsets=fit.U,
         kept=kept,
         rms_qdot_rad_s=rms_qdot,
         rms_q_rad=rms_q,
@@ -282,7 +387,7 @@ def predict(
     opts = FitOptions(window_steps=W, chunk=chunk)
     prob = _Problem(robot, log, lay, opts, result.starts[windows], result.delay_steps)
     z = (result.x - lay.mean)[lay.free] / lay.std[lay.free]
-    r = prob.residuals(z)
+    r = prob.residuals(z, result.start_offsets[windows])
     idx = result.starts[windows][:, None] + 1 + np.arange(W)[None, :]
     measured = log.qdot_rad_s[idx]
     predicted = measured + r[:, : W * n].reshape(-1, W, n) * opts.scales.qdot_rad_s

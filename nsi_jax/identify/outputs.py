@@ -1,7 +1,8 @@
 """What ``identify`` writes: identified.yaml, identify.json, fit.png, and its printed table.
 
 identified.yaml is an episode spec (``simulate --spec``, ``tune --spec``): the base spec with
-its ``randomization`` ranges centred on the estimates ± one std and the identified delay. The
+its ``randomization`` ranges centred on the estimates ± one std and the identified delay (the
+range of the plausible delays where the log cannot single one out). The
 spec has one friction range and one damping-scale range for all joints: they span every
 identified joint's estimate ± std. Its payload COM is a ball about the flange: the radius
 reaches the estimate plus its std. A group none of whose parameters is identifiable keeps the
@@ -47,7 +48,9 @@ def identified_spec(result: Identification, base: EpisodeSpec, n: int) -> Episod
         changes["joint_friction_Nm"] = _span(f, sf, of)
     if os_.any():
         changes["joint_damping_scale"] = _span(s, ss, os_)
-    sensing = dataclasses.replace(base.sensing, delay_steps=(result.delay_steps,) * 2)
+    # the delays the log cannot tell apart: a range the tuner's episodes draw from
+    delays = (min(result.delay_plausible), max(result.delay_plausible))
+    sensing = dataclasses.replace(base.sensing, delay_steps=delays)
     return base.replace(randomization=dataclasses.replace(r, **changes), sensing=sensing)
 
 
@@ -72,6 +75,8 @@ def summary(result: Identification, log_info: dict, wall_s: float) -> dict:
         {
             "parameters": params,
             "delay_steps": result.delay_steps,
+            "delay_status": result.delay_status,
+            "delay_plausible": list(result.delay_plausible),
             "delay_cost": {str(k): v for k, v in result.delay_cost.items()},
             "windows": {
                 "steps": result.window_steps,
@@ -103,8 +108,14 @@ def table(result: Identification) -> str:
             lines.append(f"{name:<22}{result.x[i]:>11.4g}{result.std[i]:>10.2g}  identified")
         else:
             lines.append(f"{name:<22}{'—':>11}{'':>10}  not identifiable")
-    costs = ", ".join(f"{d}: {c:.6g}" for d, c in result.delay_cost.items())
-    lines.append(f"{'delay_steps':<22}{result.delay_steps:>11d}{'':>10}  (cost {costs})")
+    best = result.delay_cost[result.delay_steps]
+    s2 = result.noise_ratio**2
+    gaps = ", ".join(f"{d}: +{(c - best) / s2:.3g}" for d, c in result.delay_cost.items())
+    status = result.delay_status
+    if status != "identified":
+        status += f" (plausible {list(result.delay_plausible)})"
+    lines.append(f"{'delay_steps':<22}{result.delay_steps:>11d}{'':>10}  {status}")
+    lines.append(f"{'':<22}cost over the best delay [s²]: {gaps}")
     lines.append(
         f"windows used {int(result.kept.sum())}/{len(result.starts)}; residual RMS q̇ "
         f"{result.rms_qdot_rad_s:.3g} rad/s (at the prior {result.rms_qdot_prior_rad_s:.3g}), "

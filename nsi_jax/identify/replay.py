@@ -1,10 +1,18 @@
 """The recorded torques replayed in MJX on short windows restarted from the log.
 
-Multiple shooting: window w starts at the logged state of sample s_w and integrates the
-engine's plant (:func:`nsi_jax.engine.plant_model`, its friction and its physics step) for
-W steps under the logged torque of each step (shifted by the delay, plus the robot's nominal
-gravity when the robot adds it, plus the offset). A wrong guess cannot diverge over a long
-horizon: every window starts again from the log.
+Multiple shooting: window w starts near the logged state of sample s_w and integrates the
+engine's plant (:func:`nsi_jax.simulation.scenario.plant_model`, its friction and its physics
+step) for W steps under the logged torque of each step (shifted by the delay, plus the robot's
+nominal gravity when the robot adds it, plus the offset). A wrong guess cannot diverge over a
+long horizon: every window starts again from the log.
+
+Each window's start state is an unknown of its own, ``u`` (2n,): the offset from the logged
+sample in units of the residual scales. It cannot be the logged sample itself: the sample's
+velocity noise also entered the commanded torque (the controller damped what it measured), so
+a replay that starts from the noisy sample and applies that torque at once cancels part of the
+noise, and a too-short delay fits better than the true one. With the start fitted to the whole
+window (:mod:`~nsi_jax.identify.fit` eliminates it window by window), the noise of one sample
+weighs no more than any other.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ FRICTION_VELOCITY_RAD_S = 0.01  # the engine's smooth Coulomb sign: tanh(q̇ / 0
 
 
 class PlantParams(NamedTuple):
-    """The fields of an episode that :func:`nsi_jax.engine.plant_model` reads."""
+    """The fields of an episode that :func:`~nsi_jax.simulation.scenario.plant_model` reads."""
 
     payload_mass: jax.Array
     payload_com: jax.Array
@@ -89,16 +97,30 @@ def rollout(robot: Robot, dt_s: float, x: jax.Array, q0, qdot0, tau) -> tuple[ja
     return q, qd
 
 
-def window_residuals(robot: Robot, dt_s: float, scales: Scales, x, w: Windows) -> jax.Array:
-    """(B, W·2n) scaled residuals predicted − logged (velocities, then positions)."""
+def start_state(scales: Scales, q0, qdot0, u) -> tuple[jax.Array, jax.Array]:
+    """A window's start (q, q̇): the logged sample plus ``u`` (2n,) residual scales."""
+    n = q0.shape[-1]
+    return q0 + scales.q_rad * u[..., :n], qdot0 + scales.qdot_rad_s * u[..., n:]
 
-    def one(q0, qd0, tau, q, qd):
-        qp, qdp = rollout(robot, dt_s, x, q0, qd0, tau)
-        return jnp.concatenate(
-            [((qdp - qd) / scales.qdot_rad_s).ravel(), ((qp - q) / scales.q_rad).ravel()]
-        )
 
-    r = jax.vmap(one)(w.q0, w.qdot0, w.tau, w.q, w.qdot)
+def residuals_one(robot: Robot, dt_s: float, scales: Scales, x, u, q0, qdot0, tau, q, qdot):
+    """(W·2n,) scaled residuals predicted − logged (velocities, then positions) of one window
+    started at :func:`start_state` ``(q0, qdot0, u)``."""
+    qs, qds = start_state(scales, q0, qdot0, u)
+    qp, qdp = rollout(robot, dt_s, x, qs, qds, tau)
+    return jnp.concatenate(
+        [((qdp - qdot) / scales.qdot_rad_s).ravel(), ((qp - q) / scales.q_rad).ravel()]
+    )
+
+
+def window_residuals(robot: Robot, dt_s: float, scales: Scales, x, u, w: Windows) -> jax.Array:
+    """(B, W·2n) scaled residuals of the windows ``w`` with start offsets ``u`` (B, 2n),
+    weighted (a window of weight 0 has zero residuals)."""
+
+    def one(u_b, q0, qd0, tau, q, qd):
+        return residuals_one(robot, dt_s, scales, x, u_b, q0, qd0, tau, q, qd)
+
+    r = jax.vmap(one)(u, w.q0, w.qdot0, w.tau, w.q, w.qdot)
     return r * jnp.sqrt(w.weight)[:, None]
 
 
@@ -136,17 +158,14 @@ def window_starts(log_len: int, length: int, first: int, max_windows: int) -> np
 
 
 def make_windows(
-    log: RobotLog, tau_applied: np.ndarray, starts: np.ndarray, length: int, smooth: int = 2
+    log: RobotLog, tau_applied: np.ndarray, starts: np.ndarray, length: int
 ) -> Windows:
-    """The windows starting at ``starts`` (samples), each ``length`` steps long. The start
-    state is the centred mean of the ``2 smooth + 1`` samples about the start: a fifth of the
-    sensor noise's variance for ``smooth = 2``, no lag, and an error of only the curvature
-    over ±``smooth`` samples."""
+    """The windows starting at ``starts`` (samples), each ``length`` steps long, from the
+    logged sample at each start (the start offsets are fitted, see the module docstring)."""
     idx = starts[:, None] + 1 + np.arange(length)[None, :]  # samples after each step
-    around = np.clip(starts[:, None] + np.arange(-smooth, smooth + 1)[None, :], 0, len(log) - 1)
     return Windows(
-        q0=log.q_rad[around].mean(axis=1),
-        qdot0=log.qdot_rad_s[around].mean(axis=1),
+        q0=log.q_rad[starts],
+        qdot0=log.qdot_rad_s[starts],
         tau=tau_applied[idx - 1],
         q=log.q_rad[idx],
         qdot=log.qdot_rad_s[idx],
