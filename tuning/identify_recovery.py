@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=1, help="hidden parameters' seed (1)")
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--max-windows", type=int, default=200)
+    ap.add_argument("--max-windows", type=int, default=400)
     ap.add_argument("--tune", action="store_true", help="also tune and evaluate (slow)")
     ap.add_argument("--tune-steps", type=int, default=20)
     ap.add_argument("--tune-batch", type=int, default=16)

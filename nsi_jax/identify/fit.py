@@ -60,7 +60,7 @@ class FitOptions:
     residual scales."""
 
     window_steps: int = 50
-    max_windows: int = 200
+    max_windows: int = 400
     chunk: int = 64
     max_iterations: int = 12
     reject_factor: float = 5.0

@@ -42,7 +42,7 @@ def add_identify(sub) -> None:
     )
     s.add_argument("--delay", default="0,2", help="delay range searched, LOW,HIGH steps (0,2)")
     s.add_argument("--window-steps", type=int, default=50, help="steps per window (50)")
-    s.add_argument("--max-windows", type=int, default=200, help="windows at most (200)")
+    s.add_argument("--max-windows", type=int, default=400, help="windows at most (400)")
     s.add_argument("--chunk", type=int, default=64, help="windows per compiled call (64)")
     s.add_argument("--max-iterations", type=int, default=12, help="LM iterations a fit (12)")
     s.add_argument("--spec", default=None, help="base EpisodeSpec YAML of identified.yaml")
