@@ -30,12 +30,10 @@ from nsi_jax.plant.dynamics import gravity_torque
 from nsi_jax.plant.robot import Robot
 from nsi_jax.runtime.jit import program_builder, program_jit
 from nsi_jax.simulation.episodes import EpisodeSpec, RandomizationSpec, TimingSpec
-from nsi_jax.simulation.scenario import plant_model
+from nsi_jax.simulation.scenario import coulomb_friction, plant_model
 
 from .log import RobotLog
 from .unknowns import split
-
-FRICTION_VELOCITY_RAD_S = 0.01  # the engine's smooth Coulomb sign: tanh(q̇ / 0.01)
 
 
 class PlantParams(NamedTuple):
@@ -89,7 +87,7 @@ def rollout(robot: Robot, dt_s: float, x: jax.Array, q0, qdot0, tau) -> tuple[ja
     def step(state, tau_k):
         q, qd = state
         d = physics.prepare(m, robot.data_template.replace(qpos=q, qvel=qd))
-        applied = tau_k + offset - friction * jnp.tanh(qd / FRICTION_VELOCITY_RAD_S)
+        applied = tau_k + offset - coulomb_friction(friction, qd)
         d = physics.finish(m, d, applied)
         return (d.qpos, d.qvel), (d.qpos, d.qvel)
 

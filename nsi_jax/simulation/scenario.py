@@ -148,11 +148,19 @@ def delayed(
     return buf, tau
 
 
+FRICTION_VELOCITY_RAD_S = 0.01  # the smooth Coulomb sign: tanh(q̇ / 0.01 rad/s)
+
+
+def coulomb_friction(friction_Nm: jax.Array, qdot: jax.Array) -> jax.Array:
+    """(n,) joint friction torque [Nm] opposing ``qdot``: a Coulomb term with a smooth sign."""
+    return friction_Nm * jnp.tanh(qdot / FRICTION_VELOCITY_RAD_S)
+
+
 def plant_torque(spec: EpisodeSpec, ep: Episodes, tau: jax.Array, qdot: jax.Array) -> jax.Array:
     """The joint torque [Nm] the plant feels: ``tau`` less the episode's joint friction
-    (a smoothed Coulomb term, tanh(q̇ / 0.01 rad/s)) where the spec randomizes it."""
+    (:func:`coulomb_friction`) where the spec randomizes it."""
     if spec.randomization.friction_on:
-        return tau - ep.friction_Nm * jnp.tanh(qdot / 0.01)
+        return tau - coulomb_friction(ep.friction_Nm, qdot)
     return tau
 
 
