@@ -194,3 +194,27 @@ def robot_path():
     from conftest import robot_source
 
     return robot_source("arm6")
+
+
+@pytest.mark.parametrize("flag, enabled", [([], True), (["--no-cache"], False)])
+def test_command_turns_the_caches_on_before_it_compiles(tmp_path, monkeypatch, flag, enabled):
+    """identify keeps its compiled programs like tune and check (a short log is mostly
+    compile), and --no-cache turns them off; the call comes before the log is read, so a
+    sentinel raised there stops the command before any program exists."""
+    from nsi_jax.cli import caches
+    from tuning.cli import main
+
+    class Called(Exception):
+        pass
+
+    def setup(on=True):
+        raise Called(on)
+
+    monkeypatch.setattr(caches, "setup_compilation_cache", setup)
+    log = tmp_path / "log.csv"
+    log.write_text("t,q_1\n0,0\n")
+    argv = ["identify", str(log), "--robot", str(robot_path()), "--out", str(tmp_path / "id")]
+    with pytest.raises(Called) as called:
+        main([*argv, *flag])
+    assert called.value.args == (enabled,)
+    assert not (tmp_path / "id").exists()

@@ -1,10 +1,11 @@
 """The caches as the commands use them: turned on (or off, ``--no-cache``) before anything
 compiles, and the warm-start hint that names the programs a command line used last time.
 
-``simulate``, ``tune`` and ``check`` keep their caches (XLA executables and serialized traced
-programs, see :mod:`nsi_jax.runtime.cache`) in ``$NSI_JAX_CACHE_DIR`` if set, else
-``$XDG_CACHE_HOME/nsi_jax`` (``~/.cache/nsi_jax``), so a second run with the same robot, spec
-and chunk size skips both the Python tracing and the XLA compile.
+``simulate``, ``tune``, ``check`` and ``identify`` keep their caches (XLA executables and
+serialized traced programs, see :mod:`nsi_jax.runtime.cache`) in ``$NSI_JAX_CACHE_DIR`` if set,
+else ``$XDG_CACHE_HOME/nsi_jax`` (``~/.cache/nsi_jax``), so a second run with the same robot,
+spec and chunk size skips both the Python tracing and the XLA compile (``identify`` keeps only
+the XLA executables: its programs are traced anew).
 """
 
 from __future__ import annotations

@@ -58,6 +58,7 @@ def add_identify(sub) -> None:
         help="bag: comma-separated joint names in the robot's order (robot.yaml's ROS names)",
     )
     s.add_argument("--overwrite", action="store_true", help="allow a non-empty --out")
+    s.add_argument("--no-cache", action="store_true", help="no caches (compile anew)")
     s.set_defaults(func=run)
 
 
@@ -97,10 +98,12 @@ def _base_spec(args, robot):
 
 
 def _identify(args, unknowns, log_path: Path, out: Path) -> int:
+    from nsi_jax.cli import caches
     from nsi_jax.identify import fit, outputs
     from nsi_jax.identify.log import read_csv
 
     t0 = time.perf_counter()
+    caches.setup_compilation_cache(not args.no_cache)  # a short log is mostly compile
     robot = options.robot_from_args(args)
     base = _base_spec(args, robot)
     if log_path.is_dir():
