@@ -269,3 +269,43 @@ def test_initial_carry_tangent_is_exactly_zero():
         (g_ct,) = vjp(ct.astype(jnp.float32))
         for leaf in jax.tree.leaves(g_ct):
             np.testing.assert_array_equal(leaf, 0.0)
+
+
+def test_specs_that_differ_in_sampled_ranges_share_one_episode_program(panda):
+    """episodes.program_spec drops only what the episode program does not read: the traced
+    program (jaxpr and its constants) of SPEC and of SPEC with other sampled ranges (payload,
+    friction, damping scale, pushes, the delay's low end) is the same, so the engine builds
+    one program for both; a switch the program reads (payload off, a longer delay line)
+    gives another."""
+    from nsi_jax.simulation.episodes import RandomizationSpec, program_spec, sampler
+
+    r = SPEC.randomization
+    other = SPEC.replace(
+        randomization=RandomizationSpec(
+            payload_mass_kg=(0.6, 0.7), payload_com_m=0.03, initial_offset_rad=0.0
+        ),
+        pushes=dataclasses.replace(
+            SPEC.pushes, force_N=(5.0, 9.0), onset_s=(0.01, 0.02), duration_s=(0.02, 0.04)
+        ),
+        sensing=dataclasses.replace(SPEC.sensing, delay_steps=(1, 2)),
+    )
+    assert other != SPEC and program_spec(other) == program_spec(SPEC)
+    assert program_spec(program_spec(SPEC)) == program_spec(SPEC)
+    gains = nsi_jax.Gains.default(panda)
+    eps = sampler(SPEC, panda)(jax.random.key(0), jnp.arange(2))
+
+    def traced(spec):
+        fn = jax.vmap(loop.episode_fn(panda, spec, nsi_jax.ControllerConfig(), 10), (None, 0))
+        closed = jax.make_jaxpr(fn)(gains, eps)
+        return str(closed.jaxpr), [np.asarray(c).tobytes() for c in closed.consts]
+
+    assert traced(other) == traced(program_spec(SPEC))
+    cfg = nsi_jax.ControllerConfig()
+    assert engine.batch_program(panda, other, cfg, 10, None) is engine.batch_program(
+        panda, SPEC, cfg, 10, None
+    )
+    for switched in (
+        SPEC.replace(randomization=dataclasses.replace(r, payload_mass_kg=(0.0, 0.0))),
+        SPEC.replace(sensing=dataclasses.replace(SPEC.sensing, delay_steps=(0, 3))),
+    ):
+        assert program_spec(switched) != program_spec(SPEC)

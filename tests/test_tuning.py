@@ -158,7 +158,8 @@ def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_
 
 def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch, grad_at_start):
     """A CVaR tuner of the same problem reuses the mean tuner's compiled gradient program (same
-    jitted function, same serialized-program key: no second compile), and its minibatch loss
+    jitted function, same serialized-program key: no second compile), as does a tuner on a
+    spec with other sampled ranges, and the CVaR tuner's minibatch loss
     and gradient are the mean over the worst ceil(α B) episodes of the per-episode ones
     (float32, 1e-6 relative: the same numbers summed in another order)."""
     cvar = dataclasses.replace(problem, risk=ob.parse_risk("cvar:0.5"))
@@ -166,6 +167,22 @@ def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch,
     assert t_cvar.grad_program.fn is tuner.grad_program.fn
     assert t_cvar.grad_program.key_parts == tuner.grad_program.key_parts
     assert fingerprint(cvar, SETTINGS) != fingerprint(problem, SETTINGS)  # checkpoints differ
+
+    # a spec that differs only in the ranges the sampler reads (as identify writes them: the
+    # payload and delay ranges centred on estimates) shares it too; its sampler and its
+    # checkpoints are its own
+    r, sensing = problem.spec.randomization, problem.spec.sensing
+    assert r.payload_on and sensing.delay_steps[1] >= 1
+    centred = problem.spec.replace(
+        randomization=dataclasses.replace(r, payload_mass_kg=(0.66, 0.69), payload_com_m=0.03),
+        sensing=dataclasses.replace(sensing, delay_steps=(1, sensing.delay_steps[1])),
+    )
+    identified = dataclasses.replace(problem, spec=centred)
+    t_identified = Tuner(identified, SETTINGS)
+    assert t_identified.grad_program.fn is tuner.grad_program.fn
+    assert t_identified.grad_program.key_parts == tuner.grad_program.key_parts
+    assert t_identified.sample.key_parts != tuner.sample.key_parts
+    assert fingerprint(identified, SETTINGS) != fingerprint(problem, SETTINGS)
 
     per = tuner.grad_program(theta0, batch)
     losses = np.asarray(per.loss, np.float64)

@@ -53,6 +53,7 @@ from nsi_jax.simulation.episodes import (
     RandomizationSpec,
     SensingSpec,
     TimingSpec,
+    program_spec,
 )
 from nsi_jax.simulation.metrics import EpisodeMetrics
 
@@ -205,10 +206,13 @@ class Problem:
     risk: Risk = Risk("mean")
     decimate: int = 10
 
-    def without_risk(self) -> Problem:
-        """The same problem with the default risk measure: what the per-episode gradient
-        program depends on (risk weighting happens outside it, :func:`combine`)."""
-        return dataclasses.replace(self, risk=Risk("mean"))
+    def program_problem(self) -> Problem:
+        """The same problem as the per-episode gradient program depends on: the default risk
+        measure (risk weighting happens outside it, :func:`combine`) and the spec without the
+        ranges only the sampler reads (:func:`~nsi_jax.simulation.episodes.program_spec`): a
+        mean and a CVaR tuning, or tunings on specs that differ only in those ranges, share
+        the program."""
+        return dataclasses.replace(self, risk=Risk("mean"), spec=program_spec(self.spec))
 
     def key_parts(self) -> dict[str, Any]:
         """What the traced programs depend on (for the serialized-program cache)."""
@@ -414,7 +418,7 @@ def _compiled_episode_grads(problem: Problem, mode: str):
 def compiled_episode_grads(problem: Problem, mode: str = "reverse"):
     """The jitted :func:`episode_grads_fn` of ``problem``, one per problem up to its risk
     measure (a mean and a CVaR tuning of the same problem share it)."""
-    return _compiled_episode_grads(problem.without_risk(), mode)
+    return _compiled_episode_grads(problem.program_problem(), mode)
 
 
 @program_builder(maxsize=8)

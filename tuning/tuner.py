@@ -260,10 +260,10 @@ class Tuner:
         # one process: a batch that does not split over the devices is padded (and masked)
         self.layout = EpisodeLayout.over_devices(settings.batch)
         p = problem
-        # the expensive program (per-episode gradients) does not depend on the risk measure:
-        # one serialized entry serves mean and CVaR tuning; the risk weighting is a tiny
-        # program of its own
-        shared = p.without_risk()
+        # the expensive program (per-episode gradients) does not depend on the risk measure
+        # nor on the sampled ranges: one serialized entry serves mean and CVaR tuning and
+        # specs that differ only in their ranges; the risk weighting is a tiny program
+        shared = p.program_problem()
         self.grad_program = CachedProgram(
             compiled_episode_grads(shared, settings.mode),
             f"grad-{p.robot.name}",

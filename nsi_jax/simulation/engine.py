@@ -38,7 +38,14 @@ from ..runtime.digests import robot_digest
 from ..runtime.jit import program_builder, program_jit
 from ..runtime.program_cache import CachedProgram
 from . import loop, metrics
-from .episodes import Episodes, EpisodeSpec, default_push_bodies, push_body_ids, sampler
+from .episodes import (
+    Episodes,
+    EpisodeSpec,
+    default_push_bodies,
+    program_spec,
+    push_body_ids,
+    sampler,
+)
 from .layout import EpisodeLayout, replicate
 
 
@@ -60,7 +67,6 @@ def compiled_batch(robot: Robot, spec: EpisodeSpec, config: ControllerConfig, de
     return program_jit(jax.vmap(loop.episode_fn(robot, spec, config, decimate), in_axes=(None, 0)))
 
 
-@program_builder(maxsize=16)
 def batch_program(
     robot: Robot,
     spec: EpisodeSpec,
@@ -69,7 +75,13 @@ def batch_program(
     directory: Path | None,
 ) -> CachedProgram:
     """:func:`compiled_batch` run through the serialized-program cache in ``directory``
-    (None: traced in this process)."""
+    (None: traced in this process), one per :func:`~.episodes.program_spec` of ``spec``:
+    specs that differ only in the sampled ranges share it."""
+    return _batch_program(robot, program_spec(spec), config, decimate, directory)
+
+
+@program_builder(maxsize=16)
+def _batch_program(robot, spec, config, decimate, directory) -> CachedProgram:
     key_parts = {
         "robot": robot_digest(robot),
         "spec": spec.to_dict(),

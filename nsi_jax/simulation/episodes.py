@@ -233,6 +233,28 @@ class EpisodeSpec:
         return dataclasses.replace(self, **changes)
 
 
+def program_spec(spec: EpisodeSpec) -> EpisodeSpec:
+    """``spec`` as the episode program sees it: the ranges that only the sampler reads (the
+    randomization's, the pushes' magnitude, onset, duration and bodies, the delay's low end)
+    replaced by fixed ones with the same static switches (payload, damping, friction on or
+    off; the delay line's length). The episode, evaluation and gradient programs are built and
+    cached for this spec, so specs that differ only in those ranges (a tuning scenario and the
+    one ``identify`` centres on a robot's estimates) share their compiled programs; the
+    sampler keeps the whole spec."""
+    r, d = spec.randomization, PushSpec()
+    return spec.replace(
+        randomization=RandomizationSpec(
+            payload_mass_kg=(0.0, 1.0) if r.payload_on else (0.0, 0.0),
+            joint_damping_scale=(0.5, 1.5) if r.damping_scaled else (1.0, 1.0),
+            joint_friction_Nm=(0.0, 1.0) if r.friction_on else (0.0, 0.0),
+        ),
+        pushes=dataclasses.replace(
+            spec.pushes, bodies=(), force_N=d.force_N, onset_s=d.onset_s, duration_s=d.duration_s
+        ),
+        sensing=dataclasses.replace(spec.sensing, delay_steps=(0, spec.sensing.delay_steps[1])),
+    )
+
+
 @register_tree_class  # the output of the stored sampler program
 class Episodes(NamedTuple):
     """Sampled episodes (pytree; leading batch axis when batched). k = pushes per episode.
