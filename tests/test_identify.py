@@ -218,3 +218,15 @@ def test_command_turns_the_caches_on_before_it_compiles(tmp_path, monkeypatch, f
         main([*argv, *flag])
     assert called.value.args == (enabled,)
     assert not (tmp_path / "id").exists()
+
+
+def test_windows_split_evenly_over_the_fewest_calls():
+    """fit.chunk_size: as few compiled calls as ``chunk`` allows, each no larger than it, and
+    less than one padded (wasted) window per call (64 windows a call padded 23 to 64)."""
+    for windows in range(1, 300):
+        for chunk in (1, 7, 16, 64):
+            B = fit.chunk_size(windows, chunk)
+            calls = -(-windows // B)
+            assert 1 <= B <= chunk
+            assert calls == -(-windows // chunk)
+            assert calls * B - windows < calls

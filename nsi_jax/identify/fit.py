@@ -52,7 +52,8 @@ from .unknowns import Layout, Unknowns, layout
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
     """window_steps: steps per window; max_windows: windows used at most (spread over the
-    log); chunk: windows per compiled call; max_iterations: LM iterations per fit;
+    log); chunk: windows per compiled call at most (:func:`chunk_size`); max_iterations: LM
+    iterations per fit;
     reject_factor: a window costing more than this times the median is dropped;
     identifiable_ratio: curvature std / prior std above which a parameter is not
     identifiable; start_prior: prior std of each window's start offset [residual scales];
@@ -166,18 +167,29 @@ def programs(robot: Robot, dt_s: float, scales: Scales, free: tuple[int, ...], s
     return program_jit(normal), program_jit(residuals)
 
 
-class _Problem:
-    """The windows of one delay, in chunks, and the programs that evaluate them. Start
-    offsets ``U`` are (windows, 2n) host arrays."""
+def chunk_size(windows: int, chunk: int) -> int:
+    """Windows per compiled call for ``windows`` windows and at most ``chunk`` a call: the
+    fewest calls, split evenly, so that padding (a repeated window, computed and weighted
+    0) is less than one window per call: 23 windows run as one call of 23, not one of 64;
+    400 as 7 calls of 58, not 7 of 64."""
+    calls = -(-windows // chunk)
+    return -(-windows // calls)
 
-    def __init__(self, robot, log: RobotLog, lay: Layout, options: FitOptions, starts, delay):
+
+class _Problem:
+    """The windows of one delay, in chunks of ``chunk`` windows (default: :func:`chunk_size`),
+    and the programs that evaluate them. Start offsets ``U`` are (windows, 2n) host arrays."""
+
+    def __init__(
+        self, robot, log: RobotLog, lay: Layout, options: FitOptions, starts, delay, chunk=None
+    ):
         self.lay, self.options = lay, options
         self.normal_fn, self.residual_fn = programs(
             robot, log.dt_s, options.scales, tuple(int(i) for i in lay.free), options.start_prior
         )
         tau = replay.applied_torque(robot, log, delay)
         w = replay.make_windows(log, tau, starts, options.window_steps)
-        B = options.chunk
+        B = self.chunk = chunk or chunk_size(len(starts), options.chunk)
         pad = -len(starts) % B
         w = Windows(*(np.concatenate([a, np.repeat(a[:1], pad, 0)]) for a in w))
         self.count, self.n = len(starts), robot.n
@@ -191,7 +203,7 @@ class _Problem:
 
     def _calls(self, z, U, kept):
         """(z, mean, std, u, windows) of each chunk, ``kept`` as the windows' weights."""
-        B = self.options.chunk
+        B = self.chunk
         pad = -self.count % B
         k = np.concatenate([kept, np.zeros(pad, bool)]).astype(np.float64)
         U = np.concatenate([U, np.zeros((pad, U.shape[1]))])
@@ -385,7 +397,9 @@ def predict(
     ``windows`` under the identified parameters."""
     lay, W, n = result.layout, result.window_steps, robot.n
     opts = FitOptions(window_steps=W, chunk=chunk)
-    prob = _Problem(robot, log, lay, opts, result.starts[windows], result.delay_steps)
+    # in calls of the fit's size: its compiled residual program serves
+    fit_chunk = chunk_size(len(result.starts), chunk)
+    prob = _Problem(robot, log, lay, opts, result.starts[windows], result.delay_steps, fit_chunk)
     z = (result.x - lay.mean)[lay.free] / lay.std[lay.free]
     r = prob.residuals(z, result.start_offsets[windows])
     idx = result.starts[windows][:, None] + 1 + np.arange(W)[None, :]
