@@ -230,3 +230,45 @@ def test_windows_split_evenly_over_the_fewest_calls():
             assert 1 <= B <= chunk
             assert calls == -(-windows // chunk)
             assert calls * B - windows < calls
+
+
+def test_joints_the_log_does_not_excite_keep_the_scenarios_range():
+    """identified.yaml has one damping range for all joints: with joint 1's damping identified
+    (0.4 ± 0.3) and joint 2's not, the range spans joint 1's interval AND the base spec's
+    (1, 1) -- joint 2 keeps the scenario's guess instead of being drawn from [0.1, 0.7]; with
+    both identified, their intervals alone; friction likewise; a frozen group keeps the base."""
+    from nsi_jax.identify.outputs import identified_spec
+    from nsi_jax.identify.unknowns import layout
+
+    n = 2
+    lay = layout(Unknowns(), n)
+    x, std = lay.mean.copy(), np.zeros(lay.size)
+    status = ["frozen"] * lay.size
+    for name, value, sd, st in (
+        ("damping_1_scale", 0.4, 0.3, "identified"),
+        ("damping_2_scale", 1.0, 0.0, "not identifiable"),
+        ("friction_1_Nm", 0.5, 0.1, "identified"),
+        ("friction_2_Nm", 0.3, 0.05, "identified"),
+    ):
+        i = lay.names.index(name)
+        x[i], std[i], status[i] = value, sd, st
+    base = DEFAULT_SPEC.replace(
+        randomization=dataclasses.replace(DEFAULT_SPEC.randomization, joint_damping_scale=(1, 1))
+    )
+
+    def result(status):
+        return fit.Identification(
+            lay, x, std, tuple(status), 0, (0,), {0: 0.0}, np.zeros(1, int), np.zeros((1, 4)),
+            np.ones(1, bool), 0.0, 0.0, 0.0, 1.0, 1, 50, 1e-3,
+        )  # fmt: skip
+
+    r = identified_spec(result(status), base, n).randomization
+    assert r.joint_damping_scale == pytest.approx((0.1, 1.0))
+    assert r.joint_friction_Nm == pytest.approx((0.25, 0.6))
+    assert r.payload_mass_kg == base.randomization.payload_mass_kg  # frozen
+    status[lay.names.index("damping_2_scale")] = "identified"
+    r = identified_spec(result(status), base, n).randomization
+    assert r.joint_damping_scale == pytest.approx((0.1, 1.0))  # joint 2 at 1.0 ± 0
+    x[lay.names.index("damping_2_scale")] = 0.6
+    r = identified_spec(result(status), base, n).randomization
+    assert r.joint_damping_scale == pytest.approx((0.1, 0.7))

@@ -4,9 +4,12 @@ identified.yaml is an episode spec (``simulate --spec``, ``tune --spec``): the b
 its ``randomization`` ranges centred on the estimates ± one std and the identified delay (the
 range of the plausible delays where the log cannot single one out). The
 spec has one friction range and one damping-scale range for all joints: they span every
-identified joint's estimate ± std. Its payload COM is a ball about the flange: the radius
-reaches the estimate plus its std. A group none of whose parameters is identifiable keeps the
-base spec's range. The torque offset has no spec field: it is in identify.json only.
+identified joint's estimate ± std and, where some joint of the group is not identifiable, the
+base spec's range too (that joint keeps the scenario's guess: a held pose that excites one
+joint's damping says nothing about the others'). Its payload COM is a ball about the flange:
+the radius reaches the estimate plus its std. A group none of whose parameters is
+identifiable keeps the base spec's range. The torque offset has no spec field: it is in
+identify.json only.
 """
 
 from __future__ import annotations
@@ -26,9 +29,12 @@ from .fit import Identification
 from .unknowns import split
 
 
-def _span(x, std, ok, floor=0.0):
+def _span(x, std, ok, floor=0.0, base=None):
+    """(low, high) over the ``ok`` entries' x ± std, and over ``base`` (a range) if given."""
     lo = float(np.min((x - std)[ok]))
     hi = float(np.max((x + std)[ok]))
+    if base is not None:
+        lo, hi = min(lo, base[0]), max(hi, base[1])
     return (max(floor, lo), max(floor, hi))
 
 
@@ -44,10 +50,14 @@ def identified_spec(result: Identification, base: EpisodeSpec, n: int) -> Episod
         changes["payload_mass_kg"] = _span(np.array([m]), np.array([sm]), np.array([True]))
     if oc.all() and om:
         changes["payload_com_m"] = float(np.linalg.norm(c) + np.linalg.norm(sc))
+    unexcited = np.array([st == "not identifiable" for st in result.status])
+    _, _, uf, us, _ = split(unexcited, n)
     if of.any():
-        changes["joint_friction_Nm"] = _span(f, sf, of)
+        guess = r.joint_friction_Nm if uf.any() else None
+        changes["joint_friction_Nm"] = _span(f, sf, of, base=guess)
     if os_.any():
-        changes["joint_damping_scale"] = _span(s, ss, os_)
+        guess = r.joint_damping_scale if us.any() else None
+        changes["joint_damping_scale"] = _span(s, ss, os_, base=guess)
     # the delays the log cannot tell apart: a range the tuner's episodes draw from
     delays = (min(result.delay_plausible), max(result.delay_plausible))
     sensing = dataclasses.replace(base.sensing, delay_steps=delays)
