@@ -75,6 +75,27 @@ def test_export_then_load_is_bit_identical(tmp_path):
     assert _leaves_equal(none(*args), plain) and none.last_source == "traced"
 
 
+def test_a_program_is_freed_with_its_last_reference(tmp_path):
+    """A CachedProgram that ran (loaded, or traced and written) holds no reference cycle: its
+    compiled executable goes as soon as its last user drops it, not at the garbage collector's
+    next pass (a tuner's gradient program is about 0.5 GB resident)."""
+    import gc
+    import weakref
+
+    args = _args()
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in ("exported", "loaded"):
+            prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+            prog(*args)
+            gone = weakref.ref(prog)
+            del prog
+            assert gone() is None
+    finally:
+        gc.enable()
+
+
 def test_every_key_ingredient_retraces(tmp_path, monkeypatch):
     """Changing any ingredient gives a new key, so a new trace and a new file."""
     args = _args()

@@ -191,11 +191,12 @@ class CachedProgram:
         # compiled executable; with several devices a replicated input, e.g. gains a jitted
         # function committed to device 0, is copied to every device; one in place is not)
         placed = None if is_multiprocess() else list(compiled.input_shardings[0])
+        name = self.name  # not self: run is kept in self._compiled (no reference cycle)
 
         def run(call_args):
             leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
             if len(leaves) != len(in_impls):
-                raise ValueError(f"{self.name}: program called with a different input structure")
+                raise ValueError(f"{name}: program called with a different input structure")
             if placed is not None:
                 leaves = jax.device_put(leaves, placed)
             outs = compiled(*leaves)
