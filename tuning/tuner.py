@@ -12,12 +12,14 @@ and is counted. Ctrl-C writes a checkpoint of the last finished step and raises
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
 import threading
 import time
 import warnings
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -240,6 +242,37 @@ class _Background:
         return self._out["value"]
 
 
+# The gradient programs that some tuner holds, by (program problem, mode, folder):
+# a second tuner of the same problem (a CVaR one, a shorter run, a resumed one) runs the
+# executable the first one loaded instead of loading a copy of its own (about 0.5 GB each).
+# Weak values: a program goes with the last tuner that holds it.
+_GRAD_PROGRAMS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
+def grad_program(problem: Problem, mode: str, directory: Path | None) -> CachedProgram:
+    """The per-episode gradient program of ``problem`` (any risk measure and sampled ranges:
+    :meth:`~tuning.objective.Problem.program_problem`) through the serialized-program cache in
+    ``directory``, shared by every tuner of this process that holds it."""
+    shared = problem.program_problem()
+    key = (shared, mode, directory)
+    program = _GRAD_PROGRAMS.get(key)
+    if program is None:
+        program = CachedProgram(
+            compiled_episode_grads(shared, mode),
+            f"grad-{problem.robot.name}",
+            dict(shared.key_parts(), mode=mode),
+            directory,
+        )
+        _GRAD_PROGRAMS[key] = program
+    return program
+
+
+def _adam_step(opt: adam_lib.Optimizer, theta, opt_state, grad):
+    """θ and the optimizer state after one update with ``grad``."""
+    updates, new_state = opt.update(grad, opt_state, theta)
+    return adam_lib.apply_updates(theta, updates), new_state
+
+
 class Tuner:
     """Programs and state of one tuning run (see the module docstring)."""
 
@@ -263,24 +296,17 @@ class Tuner:
         # the expensive program (per-episode gradients) does not depend on the risk measure
         # nor on the sampled ranges: one serialized entry serves mean and CVaR tuning and
         # specs that differ only in their ranges; the risk weighting is a tiny program
-        shared = p.program_problem()
-        self.grad_program = CachedProgram(
-            compiled_episode_grads(shared, settings.mode),
-            f"grad-{p.robot.name}",
-            dict(shared.key_parts(), mode=settings.mode),
-            self.program_dir,
-        )
+        self.grad_program = grad_program(p, settings.mode, self.program_dir)
         self._combine = compiled_combine(p.risk)
         self.sample = engine.sample_program(p.robot, p.spec, self.program_dir)
-        self._update = jax.jit(self._update_fn)
+        # a function of the optimizer, not a method: a jitted bound method would keep this
+        # tuner (and its gradient program's memory) alive in a reference cycle until the
+        # garbage collector next runs
+        self._update = jax.jit(functools.partial(_adam_step, self.opt))
         self._to_gains = jax.jit(p.param.to_gains)
         self.train_key = jax.random.key(settings.seed)
         self.heldout_key = jax.random.key(settings.heldout_seed)
         self._at = "of the start gains"  # what evaluate() evaluates, for distributed.doing
-
-    def _update_fn(self, theta, opt_state, grad):
-        updates, new_state = self.opt.update(grad, opt_state, theta)
-        return adam_lib.apply_updates(theta, updates), new_state
 
     def gains(self, theta):
         return self._to_gains(theta)
