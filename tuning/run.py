@@ -11,6 +11,7 @@ command line calls, between its own checks, processes and messages.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import sys
 import time
@@ -219,6 +220,11 @@ def write_outputs(
         report.before_after_figure(held.before, held.after, ("start gains", "tuned")),
         out / "before_after.png",
     )
+    # matplotlib's text layout leaves reference cycles (pyparsing's exceptions and their
+    # tracebacks) that hold the frames that called it, this one and its callers: collected now,
+    # the tuner and the simulation results go as soon as the caller drops them, not at the
+    # garbage collector's next pass (a tuner's gradient program is about 0.5 GB resident)
+    gc.collect()
     return list(OUTPUTS)
 
 
