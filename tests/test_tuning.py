@@ -157,13 +157,14 @@ def test_diverging_episode_keeps_the_gradient_finite(tuner, theta0, batch, grad_
 
 
 def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch, grad_at_start):
-    """A CVaR tuner of the same problem reuses the mean tuner's compiled gradient program (same
-    jitted function, same serialized-program key: no second compile), as does a tuner on a
-    spec with other sampled ranges, and the CVaR tuner's minibatch loss
+    """A CVaR tuner of the same problem reuses the mean tuner's compiled gradient program (the
+    same loaded program: no second compile or load), as does a tuner on a spec with other
+    sampled ranges, and the CVaR tuner's minibatch loss
     and gradient are the mean over the worst ceil(α B) episodes of the per-episode ones
     (float32, 1e-6 relative: the same numbers summed in another order)."""
     cvar = dataclasses.replace(problem, risk=ob.parse_risk("cvar:0.5"))
     t_cvar = Tuner(cvar, SETTINGS)
+    assert t_cvar.grad_program is tuner.grad_program  # the executable the mean tuner loaded
     assert t_cvar.grad_program.fn is tuner.grad_program.fn
     assert t_cvar.grad_program.key_parts == tuner.grad_program.key_parts
     assert fingerprint(cvar, SETTINGS) != fingerprint(problem, SETTINGS)  # checkpoints differ
@@ -179,6 +180,7 @@ def test_mean_and_cvar_share_one_gradient_program(problem, tuner, theta0, batch,
     )
     identified = dataclasses.replace(problem, spec=centred)
     t_identified = Tuner(identified, SETTINGS)
+    assert t_identified.grad_program is tuner.grad_program
     assert t_identified.grad_program.fn is tuner.grad_program.fn
     assert t_identified.grad_program.key_parts == tuner.grad_program.key_parts
     assert t_identified.sample.key_parts != tuner.sample.key_parts
@@ -311,6 +313,26 @@ def test_first_step_computed_during_the_start_evaluation_equals_the_inline_step(
     two = Tuner(tuner.problem, dataclasses.replace(SETTINGS, steps=2, eval_every=1))
     two.run(state)  # from step 1: no background step
     assert started == ["nsi_jax-first-step"]
+
+
+def test_a_tuner_is_freed_with_its_last_reference(tuner, theta0):
+    """A tuner that ran holds no reference cycle: it and its compiled programs go as soon as
+    its last user drops it, not at the garbage collector's next pass (a command or notebook
+    that tunes several times in one process would otherwise keep one gradient program of
+    about 0.5 GB per finished run)."""
+    import gc
+    import weakref
+
+    one = Tuner(tuner.problem, dataclasses.replace(SETTINGS, steps=1, eval_every=1))
+    assert one.run(one.initial_state(theta0)).step == 1
+    gc.collect()
+    gc.disable()
+    try:
+        gone = weakref.ref(one)
+        del one
+        assert gone() is None
+    finally:
+        gc.enable()
 
 
 _TWO_DEVICES = """
@@ -582,7 +604,11 @@ def test_tune_into_writes_what_the_command_writes(tmp_path, monkeypatch):
     """``tuning.run.tune_into`` (what a notebook calls) given the job of a command line writes
     the command's gains.yaml, byte for byte: the command is those steps plus its checks and
     messages. (In process; the same robot object, so the second run loads the first one's
-    programs.)"""
+    programs.) Nothing of the run outlives it: its tuner (and gradient program) is freed on
+    return, without waiting for the garbage collector (matplotlib's figures leave reference
+    cycles that held the calling frames)."""
+    import gc
+
     from nsi_jax.cli import options
     from tuning import cli, run
     from tuning.objective import ObjectiveSpec
@@ -600,7 +626,14 @@ def test_tune_into_writes_what_the_command_writes(tmp_path, monkeypatch):
         settings=TuneSettings(steps=6, batch=B, heldout=4, eval_every=2, learning_rate=0.3),
         start=nsi_jax.Gains.default(robot),
     )
-    held = run.tune_into(tmp_path / "py", job, progress=False)
+    gc.collect()
+    gc.disable()
+    try:
+        held = run.tune_into(tmp_path / "py", job, progress=False)
+        left = [o for o in gc.get_objects() if isinstance(o, Tuner) and o.problem.robot is robot]
+    finally:
+        gc.enable()
+    assert not left
     written = sorted(p.name for p in (tmp_path / "py").iterdir())
     assert written == sorted([*run.OUTPUTS, CHECKPOINT])
     got = (tmp_path / "py" / "gains.yaml").read_bytes()
