@@ -96,6 +96,39 @@ def test_a_program_is_freed_with_its_last_reference(tmp_path):
         gc.enable()
 
 
+def test_two_threads_asking_at_once_load_the_program_once(tmp_path, monkeypatch):
+    """Two threads that call the same CachedProgram at once (a tuner's first step in the
+    background and a second tuner of the same problem) get one loaded program: the second
+    waits for the first's load instead of loading (or tracing and writing) a copy of its own,
+    which doubled the resident size of a gradient program. The first load is slowed (0.5 s)
+    so that the two calls overlap."""
+    import threading
+    import time
+
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)  # an entry to load
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    real, loads = prog._load_or_export, []
+
+    def slow_load(*a):
+        loads.append(threading.current_thread().name)
+        time.sleep(0.5)
+        return real(*a)
+
+    monkeypatch.setattr(prog, "_load_or_export", slow_load)
+    outs = {}
+    threads = [
+        threading.Thread(target=lambda n=n: outs.update({n: prog(*args)}), name=f"t{n}")
+        for n in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(loads) == 1, loads
+    assert _leaves_equal(outs[0], outs[1]) and _leaves_equal(outs[0], TOY(*args))
+
+
 def test_every_key_ingredient_retraces(tmp_path, monkeypatch):
     """Changing any ingredient gives a new key, so a new trace and a new file."""
     args = _args()

@@ -34,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -121,6 +122,9 @@ class CachedProgram:
         self.key_parts = json.loads(json.dumps(key_parts, sort_keys=True, default=str))
         self.directory = None if directory is None else Path(directory)
         self._compiled: dict[str, Callable] = {}
+        # one load (or trace and write) per input layout even when two threads ask at once (a
+        # tuner's first step in the background and another tuner of the same problem)
+        self._lock = threading.Lock()
         self.last_source: str | None = None
         self.last_prefetched = False
 
@@ -168,10 +172,11 @@ class CachedProgram:
             return run
         ingredients = self.ingredients(args)
         digest = self.digest(ingredients)
-        run = self._compiled.get(digest)
-        if run is None:
-            run = self._load_or_export(args, ingredients, digest)
-            self._compiled[digest] = run
+        with self._lock:
+            run = self._compiled.get(digest)
+            if run is None:
+                run = self._load_or_export(args, ingredients, digest)
+                self._compiled[digest] = run
         return run
 
     def _load_or_export(self, args, ingredients, digest) -> Callable:
