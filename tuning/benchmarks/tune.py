@@ -588,12 +588,18 @@ def run_gradient(ctx: Context, trace: Trace) -> Trace:
     import jax
     import numpy as np
 
+    from nsi_jax.runtime.program_cache import CachedProgram
+
     from .. import adam as adam_lib
     from ..tuner import Tuner, optimizer
 
     run = Run(ctx, trace)
     s = ctx.settings
     tuner = Tuner(ctx.problem, s, program_dir=ctx.program_dir)
+    # a program of its own, loaded in the timed region as every method's is: Tuner would share
+    # the one the prewarm's tuner (still alive) loaded
+    g = tuner.grad_program
+    tuner.grad_program = CachedProgram(g.fn, g.name, g.key_parts, g.directory)
 
     def make_update(steps: int):
         opt = optimizer(dataclasses.replace(s, steps=max(2, steps)))
