@@ -542,6 +542,24 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     assert other.last_source == "exported" and not other.last_prefetched
 
 
+def test_an_entry_a_live_program_holds_is_not_prefetched_again(tmp_path):
+    """While a program of this process holds an entry loaded, prefetching that entry is
+    skipped: nobody would take the copy (a second tuner of the same problem runs the first
+    one's program), which stayed compiled, about 1 GB for a gradient program. Once the
+    program is gone, the entry is prefetched again."""
+    args = _args()
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    prog(*args)
+    (path,) = tmp_path.glob("toy-*.nsiprog")
+    prefetch.prefetch([path])
+    assert path not in prefetch._PREFETCHED
+    del prog
+    prefetch.prefetch([path])
+    assert path in prefetch._PREFETCHED
+    again = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    assert _leaves_equal(again(*args), TOY(*args)) and again.last_prefetched
+
+
 _SHARDED_PREFETCH = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np

@@ -15,6 +15,7 @@ import hashlib
 import json
 import threading
 import time
+import weakref
 from collections.abc import Mapping
 from concurrent.futures import Future
 from pathlib import Path
@@ -24,6 +25,9 @@ from .atomic import write_text
 from .program_file import MAX_ENTRIES, SUFFIX, compile_entry, prune, read_entry
 
 _USED: list[Path] = []  # entries this process loaded or wrote, in order
+# entries a live program of this process holds loaded (weak values: the programs): not
+# prefetched again, a copy nobody would take (a gradient program is about 1 GB resident)
+_HELD: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 _PREFETCHED: dict[Path, Future] = {}
 _HINTS = "hints"
 
@@ -41,7 +45,7 @@ def prefetch(paths) -> None:
     skipped."""
     for p in paths:
         p = Path(p)
-        if p in _PREFETCHED or not p.is_file():
+        if p in _PREFETCHED or p in _HELD or not p.is_file():
             continue
         fut: Future = Future()
         _PREFETCHED[p] = fut
@@ -124,6 +128,9 @@ def recall(directory: str | Path | None, hint_key: Mapping[str, Any]) -> list[Pa
         return []
 
 
-def note_used(path: Path) -> None:
-    """Record that this process ran the entry at ``path`` (see :func:`used_entries`)."""
+def note_used(path: Path, holder: Any = None) -> None:
+    """Record that this process ran the entry at ``path`` (see :func:`used_entries`), loaded
+    in ``holder`` (a program object: while it lives, :func:`prefetch` skips the entry)."""
     _USED.append(path)
+    if holder is not None:
+        _HELD[path] = holder

@@ -189,7 +189,7 @@ class CachedProgram:
             self._write(path, ingredients, entry)
             loaded = entry, compile_entry(entry, avals)
         entry, compiled = loaded
-        note_used(path)
+        note_used(path, self)
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
         # one process: each input moved to where the program takes it, committed or not (one
