@@ -59,8 +59,13 @@ def _caches(program_caches):
 
 
 @pytest.fixture(scope="module")
-def problem(panda):
-    return ob.make_problem(panda, Parameterization.for_robot(panda), SPEC)
+def problem():
+    """On the robot object that the in-process commands below load (load_robot_cached): their
+    tuners then run this file's gradient program instead of loading a copy (about 1 GB)."""
+    from nsi_jax.cli import options
+
+    robot = options.load_robot_cached("panda")
+    return ob.make_problem(robot, Parameterization.for_robot(robot), SPEC)
 
 
 @pytest.fixture(scope="module")
