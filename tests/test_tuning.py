@@ -634,8 +634,9 @@ def test_tune_into_writes_what_the_command_writes(tmp_path, monkeypatch):
     gc.collect()
     gc.disable()
     try:
+        before = {id(o) for o in gc.get_objects() if isinstance(o, Tuner)}  # this file's
         held = run.tune_into(tmp_path / "py", job, progress=False)
-        left = [o for o in gc.get_objects() if isinstance(o, Tuner) and o.problem.robot is robot]
+        left = [o for o in gc.get_objects() if isinstance(o, Tuner) and id(o) not in before]
     finally:
         gc.enable()
     assert not left
