@@ -255,6 +255,7 @@ def test_an_entry_that_would_run_code_is_not_run(tmp_path):
     assert len(rebuilt) == 1 and "rebuilding" in str(rebuilt[0].message), caught
     assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
     _replace_body(path, pickle.dumps({"serialized": _OpensAMarker(marker)}))
+    del prog  # (while a program holds the entry loaded, it is not prefetched)
     prefetch.prefetch([path])  # the background reader does not run it either
     prefetch.join_prefetch_threads()
     assert not marker.exists()
