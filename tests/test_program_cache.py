@@ -75,6 +75,60 @@ def test_export_then_load_is_bit_identical(tmp_path):
     assert _leaves_equal(none(*args), plain) and none.last_source == "traced"
 
 
+def test_a_program_is_freed_with_its_last_reference(tmp_path):
+    """A CachedProgram that ran (loaded, or traced and written) holds no reference cycle: its
+    compiled executable goes as soon as its last user drops it, not at the garbage collector's
+    next pass (a tuner's gradient program is about 0.5 GB resident)."""
+    import gc
+    import weakref
+
+    args = _args()
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in ("exported", "loaded"):
+            prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+            prog(*args)
+            gone = weakref.ref(prog)
+            del prog
+            assert gone() is None
+    finally:
+        gc.enable()
+
+
+def test_two_threads_asking_at_once_load_the_program_once(tmp_path, monkeypatch):
+    """Two threads that call the same CachedProgram at once (a tuner's first step in the
+    background and a second tuner of the same problem) get one loaded program: the second
+    waits for the first's load instead of loading (or tracing and writing) a copy of its own,
+    which doubled the resident size of a gradient program. The first load is slowed (0.5 s)
+    so that the two calls overlap."""
+    import threading
+    import time
+
+    args = _args()
+    CachedProgram(TOY, "toy", {"v": 1}, tmp_path)(*args)  # an entry to load
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    real, loads = prog._load_or_export, []
+
+    def slow_load(*a):
+        loads.append(threading.current_thread().name)
+        time.sleep(0.5)
+        return real(*a)
+
+    monkeypatch.setattr(prog, "_load_or_export", slow_load)
+    outs = {}
+    threads = [
+        threading.Thread(target=lambda n=n: outs.update({n: prog(*args)}), name=f"t{n}")
+        for n in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(loads) == 1, loads
+    assert _leaves_equal(outs[0], outs[1]) and _leaves_equal(outs[0], TOY(*args))
+
+
 def test_every_key_ingredient_retraces(tmp_path, monkeypatch):
     """Changing any ingredient gives a new key, so a new trace and a new file."""
     args = _args()
@@ -201,6 +255,7 @@ def test_an_entry_that_would_run_code_is_not_run(tmp_path):
     assert len(rebuilt) == 1 and "rebuilding" in str(rebuilt[0].message), caught
     assert prog.last_source == "exported" and _leaves_equal(out, TOY(*args))
     _replace_body(path, pickle.dumps({"serialized": _OpensAMarker(marker)}))
+    del prog  # (while a program holds the entry loaded, it is not prefetched)
     prefetch.prefetch([path])  # the background reader does not run it either
     prefetch.join_prefetch_threads()
     assert not marker.exists()
@@ -486,6 +541,24 @@ def test_prefetch_serves_the_first_call_only_when_the_key_matches(tmp_path):
     with pytest.warns(ProgramCacheWarning, match="ingredients differ"):
         other(*args)
     assert other.last_source == "exported" and not other.last_prefetched
+
+
+def test_an_entry_a_live_program_holds_is_not_prefetched_again(tmp_path):
+    """While a program of this process holds an entry loaded, prefetching that entry is
+    skipped: nobody would take the copy (a second tuner of the same problem runs the first
+    one's program), which stayed compiled, about 1 GB for a gradient program. Once the
+    program is gone, the entry is prefetched again."""
+    args = _args()
+    prog = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    prog(*args)
+    (path,) = tmp_path.glob("toy-*.nsiprog")
+    prefetch.prefetch([path])
+    assert path not in prefetch._PREFETCHED
+    del prog
+    prefetch.prefetch([path])
+    assert path in prefetch._PREFETCHED
+    again = CachedProgram(TOY, "toy", {"v": 1}, tmp_path)
+    assert _leaves_equal(again(*args), TOY(*args)) and again.last_prefetched
 
 
 _SHARDED_PREFETCH = """

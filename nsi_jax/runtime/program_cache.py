@@ -34,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -121,6 +122,9 @@ class CachedProgram:
         self.key_parts = json.loads(json.dumps(key_parts, sort_keys=True, default=str))
         self.directory = None if directory is None else Path(directory)
         self._compiled: dict[str, Callable] = {}
+        # one load (or trace and write) per input layout even when two threads ask at once (a
+        # tuner's first step in the background and another tuner of the same problem)
+        self._lock = threading.Lock()
         self.last_source: str | None = None
         self.last_prefetched = False
 
@@ -168,10 +172,11 @@ class CachedProgram:
             return run
         ingredients = self.ingredients(args)
         digest = self.digest(ingredients)
-        run = self._compiled.get(digest)
-        if run is None:
-            run = self._load_or_export(args, ingredients, digest)
-            self._compiled[digest] = run
+        with self._lock:
+            run = self._compiled.get(digest)
+            if run is None:
+                run = self._load_or_export(args, ingredients, digest)
+                self._compiled[digest] = run
         return run
 
     def _load_or_export(self, args, ingredients, digest) -> Callable:
@@ -184,18 +189,19 @@ class CachedProgram:
             self._write(path, ingredients, entry)
             loaded = entry, compile_entry(entry, avals)
         entry, compiled = loaded
-        note_used(path)
+        note_used(path, self)
         in_impls, out_impls = entry["in_key_impls"], entry["out_key_impls"]
         out_tree = entry["out_tree"]
         # one process: each input moved to where the program takes it, committed or not (one
         # compiled executable; with several devices a replicated input, e.g. gains a jitted
         # function committed to device 0, is copied to every device; one in place is not)
         placed = None if is_multiprocess() else list(compiled.input_shardings[0])
+        name = self.name  # not self: run is kept in self._compiled (no reference cycle)
 
         def run(call_args):
             leaves = [_to_data(x) for x in jax.tree.leaves(call_args)]
             if len(leaves) != len(in_impls):
-                raise ValueError(f"{self.name}: program called with a different input structure")
+                raise ValueError(f"{name}: program called with a different input structure")
             if placed is not None:
                 leaves = jax.device_put(leaves, placed)
             outs = compiled(*leaves)
