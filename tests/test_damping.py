@@ -429,3 +429,35 @@ def test_task_damping_gradients_isotropic():
         # the path through J adds Cholesky solves (cond(A) ~1e2): same tolerance reasoning as
         # above with |D| ~ 1e2: atol = rtol = 1e-5.
         check_grads(f, args, order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+
+
+def _scans(jaxpr) -> int:
+    """Scans in a jaxpr, nested ones included (the Newton–Schulz iteration is one)."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "scan"
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            count += _scans(sub)
+    return count
+
+
+def test_spd_sqrtm_result_saved_by_the_step_policy():
+    # Under jax.checkpoint with the episode step's policy the root is a saved residual: the
+    # backward pass does not run the iteration again to recompute it (one scan fewer than
+    # with nothing saved: the forward iteration, the recomputation, the Fréchet pass), and
+    # the gradient is the same (the same operations on the same values: rounding only).
+    from nsi_jax.simulation.loop import STEP_POLICY
+
+    A = jnp.asarray(REPEATED["diag(2,2,5)"]) + 0.3 * jnp.eye(3)
+
+    def loss(policy):
+        # the root times X (as the damping's F S Fᵀ): its derivative needs the root itself
+        step = jax.checkpoint(lambda X: dmp.spd_sqrtm(X @ X.T) @ X, policy=policy)
+        return lambda X: jnp.sum(jnp.sin(step(X)))
+
+    grads = {}
+    for name, policy in (("saved", STEP_POLICY), ("none", None)):
+        grads[name] = jax.grad(loss(policy))
+        grads[name + "_scans"] = _scans(jax.make_jaxpr(grads[name])(A).jaxpr)
+    assert grads["saved_scans"] == grads["none_scans"] - 1
+    np.testing.assert_allclose(grads["saved"](A), grads["none"](A), rtol=1e-13, atol=0)

@@ -20,12 +20,18 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 from jax.extend.core import Primitive
 from jax.interpreters import ad, batching, mlir
 
 from . import linalg as la
 
 _TINY = 1e-12
+
+# The name of spd_sqrtm's result in a jax.checkpoint: a checkpoint policy that saves it
+# (jax.checkpoint_policies.save_only_these_names(CHECKPOINT_NAME)) lets the backward pass's
+# recomputation skip the iteration (see nsi_jax.simulation.loop.run_episode).
+CHECKPOINT_NAME = "nsi_jax_sqrtm"
 
 # Eigenvalue spread λ_max/λ_min of the matrix that the square root resolves to the dtype's
 # precision (float32 cannot resolve wider spreads anyway). For natural frequencies this is
@@ -156,6 +162,7 @@ def spd_sqrtm(A: jax.Array) -> jax.Array:
     derivative is finite at repeated eigenvalues (isotropic K) and at zero ones: forward mode
     is the jvp of the iteration, reverse mode the same linear map (self-adjoint: see the module
     docstring). 12 (float32) / 16 (float64) steps (7×7) reach the dtype's precision for
-    eigenvalue spreads up to :data:`SQRTM_SPREAD`.
+    eigenvalue spreads up to :data:`SQRTM_SPREAD`. The result is named
+    :data:`CHECKPOINT_NAME` for checkpoint policies.
     """
-    return _sqrtm_sym(0.5 * (A + A.T))
+    return checkpoint_name(_sqrtm_sym(0.5 * (A + A.T)), CHECKPOINT_NAME)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from ..errors import ConfigError
 from ..law import linalg as la
-from ..law import nullspace, rotations
+from ..law import nullspace, rotations, sqrtm
 from ..law.controller import (
     ControllerConfig,
     ControllerState,
@@ -172,13 +172,15 @@ def initial_carry(robot: Robot, spec: EpisodeSpec, state, g0: jax.Array) -> Carr
 
 
 def carry_bytes(robot: Robot, spec: EpisodeSpec) -> int:
-    """Bytes of one episode's scan carry: what reverse mode with ``remat="step"`` keeps per
-    step and episode."""
+    """Bytes that reverse mode with ``remat="step"`` keeps per step and episode: the scan's
+    carry and the damping update's two square roots (6 × 6 and n × n, saved by
+    :data:`STEP_POLICY`; counted whatever the damping modes)."""
     g0 = jnp.zeros(robot.n, robot.dtype)
     carry = jax.eval_shape(
         lambda: initial_carry(robot, spec, physics_state(robot.data_template), g0)
     )
-    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry)))
+    roots = (6 * 6 + robot.n * robot.n) * jnp.dtype(robot.dtype).itemsize
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(carry))) + roots
 
 
 def null_error(J: jax.Array, dq: jax.Array) -> jax.Array:
@@ -309,6 +311,16 @@ def act(
     return Action(cs_new, tau, tau_applied, buf, d_new)
 
 
+def _every(mask: jax.Array) -> jax.Array:
+    """``jnp.all`` of a small boolean vector, written out: under a large ``vmap`` a
+    reduction over a few entries is a kernel of its own in every step, the written-out
+    ``&`` fuses with the step's elementwise code (as :func:`nsi_jax.law.linalg.vsum`)."""
+    out = mask[0]
+    for i in range(1, mask.shape[0]):
+        out = out & mask[i]
+    return out
+
+
 class Accounted(NamedTuple):
     """One step's bookkeeping: whether it went bad, whether it counts, the counted torque
     [Nm] (the last one where it does not count), the accumulators, |e_p| [m] and |e_R| [rad]."""
@@ -340,17 +352,13 @@ def account(
     e_p = t.p_world_ee - target.p_world_ee
     e_r = rotations.rotation_error_axis_angle(t.R_world_ee, target.R_world_ee)
     e_n = null_error(t.J, t.q - ep.q_init)
-    finite = (
-        jnp.all(jnp.isfinite(a.d_new.qpos))
-        & jnp.all(jnp.isfinite(a.d_new.qvel))
-        & jnp.all(jnp.isfinite(a.tau_applied))
-    )
+    finite = _every(jnp.isfinite(jnp.concatenate([a.d_new.qpos, a.d_new.qvel, a.tau_applied])))
     # |e_p|, |e_R| in the form metrics.update uses (one computation after CSE)
     ep_norm, er_norm = (jnp.sqrt(la.dot(x, x) + 1e-30) for x in (e_p, e_r))
     now_bad = valid & (~finite | (ep_norm > st.spec.diverge_error_m))
     counted = valid & ~now_bad
     tau_m = jnp.where(counted, a.tau_applied, carry.tau_prev)
-    sat = jnp.any(jnp.abs(tau_m) >= limits * (1 - 1e-6))
+    sat = ~_every(~(jnp.abs(tau_m) >= limits * (1 - 1e-6)))
     acc = metrics.update(
         carry.acc,
         step,
@@ -422,6 +430,13 @@ def window(
     return carry, jnp.max(env, axis=0)
 
 
+# What the backward pass keeps of a checkpointed step besides its carry: the damping update's
+# matrix square roots (their iteration is most of the update's cost; recomputing the step for
+# its residuals then skips it). Per step and episode (6² + n²) floats more, saved also at
+# held steps (the update's lax.cond returns them at every step).
+STEP_POLICY = jax.checkpoint_policies.save_only_these_names(sqrtm.CHECKPOINT_NAME)
+
+
 def run_episode(
     st: EpisodeStatics, remat: Remat, gains: Gains, ep: Episodes, trace: bool = False
 ) -> EpisodeOutput | tuple[EpisodeOutput, StepTrace]:
@@ -437,7 +452,7 @@ def run_episode(
     remat_fn = functools.partial(jax.checkpoint, prevent_cse=False)
     step_fn = functools.partial(control_step, st, gains, ep, setup, trace=trace)
     if remat != "none":
-        step_fn = remat_fn(step_fn)
+        step_fn = remat_fn(step_fn, policy=STEP_POLICY)
     window_fn = functools.partial(window, st, step_fn, trace=trace)
     if remat == "window":
         window_fn = remat_fn(window_fn)
@@ -479,8 +494,9 @@ def episode_fn(
       residuals: gigabytes);
     - "step": a checkpoint around each control step. The backward pass keeps one carry per
       step (:func:`carry_bytes` per episode and step: the physics state, controller state and
-      accumulators) and evaluates each step twice in all. The cheapest gradient where its
-      memory fits;
+      accumulators, and the damping update's square roots, :data:`STEP_POLICY`) and
+      evaluates each step twice in all (the roots' iteration once). The cheapest gradient
+      where its memory fits;
     - "window": checkpoints around each window of ``decimate`` steps and each step inside it:
       one carry per window, so ``decimate`` times less memory, at the cost of a third
       evaluation of each step.
