@@ -148,9 +148,14 @@ def test_bad_arguments(panda):
 def test_carry_bytes_counts_the_carry(panda):
     """What reverse mode keeps per step and episode: the physics state (qpos, qvel, act,
     qacc_warmstart, time; not the rest of MJX's data, which prepare() recomputes), the
-    controller state, the torque delay line and the accumulators. Two more delay steps add two
-    rows of n float32 torques to the delay line; one more push adds its accumulators."""
+    controller state, the torque delay line and the accumulators, and the damping update's two
+    square roots (6 × 6 and n × n float32, saved by loop.STEP_POLICY). Two more delay steps add
+    two rows of n float32 torques to the delay line; one more push adds its accumulators."""
     base = loop.carry_bytes(panda, SPEC)
+    g0 = jnp.zeros(panda.n, panda.dtype)
+    carry0 = loop.initial_carry(panda, SPEC, loop.physics_state(panda.data_template), g0)
+    carry = sum(np.asarray(x).nbytes for x in jax.tree.leaves(carry0))
+    assert base - carry == (6 * 6 + panda.n**2) * 4
     d = panda.data_template
     state = sum(np.asarray(getattr(d, f)).nbytes for f in ("qpos", "qvel", "act", "time"))
     state += np.asarray(d.qacc_warmstart).nbytes
