@@ -1,6 +1,6 @@
 """Execute the notebooks in place, with their outputs, at the size a reader wants.
 
-    python notebooks/execute.py                      # all four, full size
+    python notebooks/execute.py                      # all five, full size
     python notebooks/execute.py 02_tune_gains.ipynb  # one of them
 
 Each notebook runs top to bottom in a fresh Jupyter kernel (cwd: this folder; files the
@@ -46,6 +46,7 @@ NOTEBOOKS = (
     "02_tune_gains.ipynb",
     "03_gains_for_the_robot.ipynb",
     "04_your_own_arm.ipynb",
+    "05_identify_then_tune.ipynb",
 )
 COMMAND = "python notebooks/execute.py"
 DPI = 72  # stored figures: about 40-80 kB each at the notebooks' figure sizes

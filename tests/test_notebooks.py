@@ -114,7 +114,7 @@ def _slowest_cells(nb, k: int = 3) -> str:
 
 
 def test_all_notebooks_present_executed_and_current():
-    """The four notebooks exist, are stored executed at their full size by the execute script,
+    """The notebooks exist, are stored executed at their full size by the execute script,
     every code cell's outputs come from its present source, and each file stays small."""
     found = sorted(p.name for p in NOTEBOOKS_DIR.glob("*.ipynb"))
     assert found == sorted(execute.NOTEBOOKS)
