@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes
 import gc
 import os
+import resource
 import time
 from pathlib import Path
 
@@ -73,7 +74,13 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-RSS_LOG_ENV = "NSI_JAX_TEST_RSS_LOG"  # a file: one line per test file (worker, RSS, peak)
+RSS_LOG_ENV = "NSI_JAX_TEST_RSS_LOG"  # a file: one line per test file (worker, RSS, peak, time)
+
+
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and its finished children."""
+    usage = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in usage)
 
 
 def _rss_kib() -> tuple[int, int]:
@@ -101,7 +108,9 @@ def _release_programs_after_each_file(request):
     memory back: with --dist loadfile a worker runs whole files, and a program another file
     needs again loads from the suite's persistent XLA cache (CACHE_ROOT/xla) in about a second
     instead of staying resident for the rest of the session. Without this a worker grows to
-    about 6-8 GB; $NSI_JAX_TEST_RSS_LOG=FILE logs each file's resident size before and after."""
+    about 6-8 GB; $NSI_JAX_TEST_RSS_LOG=FILE logs each file's resident size before and after,
+    its wall time and its CPU time (this worker and the subprocesses it waited for)."""
+    wall0, cpu0 = time.perf_counter(), _cpu_s()
     yield
     from nsi_jax.runtime.jit import release_programs
 
@@ -117,7 +126,8 @@ def _release_programs_after_each_file(request):
             f.write(
                 f"{time.time():.0f}\t{worker}\t{Path(request.node.path).name}\t"
                 f"rss_before_MiB={before[0] // 1024}\trss_after_MiB={after[0] // 1024}\t"
-                f"peak_MiB={after[1] // 1024}\n"
+                f"peak_MiB={after[1] // 1024}\twall_s={time.perf_counter() - wall0:.1f}\t"
+                f"cpu_s={_cpu_s() - cpu0:.1f}\n"
             )
 
 
