@@ -514,6 +514,34 @@ def test_enable_after_the_first_compile_takes_effect(tmp_path):
     assert int(p.stdout.strip().splitlines()[-1]) >= 1, p.stdout
 
 
+def test_a_copied_cache_folder_still_serves_its_executables(tmp_path):
+    """The XLA cache's keys do not depend on where the folder is: a folder copied elsewhere (a
+    CI cache restored to another path, a container image) hits on every program it holds.
+    (JAX's default put the GPU autotuning cache's path, inside the folder, into every key: the
+    copy missed on all of them and compiled everything again.)"""
+    import shutil
+    import subprocess
+    import sys
+
+    def compile_in(folder) -> None:
+        code = (
+            "import jax, jax.numpy as jnp\n"
+            "from nsi_jax.runtime import cache\n"
+            f"cache.enable({str(folder)!r})\n"
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0)\n"
+            "jax.jit(lambda x: jnp.cos(x) * 3 + x)(1.0)\n"
+        )
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr[-2000:]
+
+    compile_in(tmp_path / "a")
+    entries = sorted(p.name for p in (tmp_path / "a" / "xla").iterdir())
+    assert entries, "nothing was written to the XLA cache"
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    compile_in(tmp_path / "b")
+    assert sorted(p.name for p in (tmp_path / "b" / "xla").iterdir()) == entries
+
+
 # -- the stored executable and warm starts in the background -----------------------------------
 
 

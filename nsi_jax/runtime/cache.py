@@ -31,6 +31,10 @@ CACHE_ENV = "NSI_JAX_CACHE_DIR"
 # is 1 s, which would leave the episode sampler out of it).
 MIN_COMPILE_TIME_S = 0.1
 
+# XLA's own caches that JAX turns on beside its persistent cache (its default: the GPU
+# autotuning cache). None: see :func:`enable`.
+XLA_EXTRA_CACHES = "none"
+
 _state: dict[str, Path | None] = {"root": None}
 
 
@@ -68,6 +72,11 @@ def enable(root: str | Path | None = None, programs: bool = True) -> Path | None
     warn_if_shared(folders)
     _set_xla_cache(True, root / "xla")
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
+    # JAX's default also turns on XLA's GPU autotuning cache, a folder inside the cache
+    # folder whose path then enters every executable's cache key: a cache folder copied or
+    # moved elsewhere (a CI cache, a container image, a renamed home) would miss on every
+    # program. Off, the keys do not depend on where the folder is.
+    jax.config.update("jax_persistent_cache_enable_xla_caches", XLA_EXTRA_CACHES)
     _state["root"] = root if programs else None
     return root
 
