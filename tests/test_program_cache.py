@@ -75,6 +75,34 @@ def test_export_then_load_is_bit_identical(tmp_path):
     assert _leaves_equal(none(*args), plain) and none.last_source == "traced"
 
 
+def test_trace_ahead_writes_the_entry_and_the_call_only_compiles_it(tmp_path):
+    """trace_ahead traces and writes the program without compiling it; the first call then
+    compiles that trace (no second trace) and gives what the function gives. Where there is
+    nothing to trace (an entry in the folder, or no folder) it does nothing."""
+    traces = []
+
+    def counted(params, key):
+        traces.append(1)  # runs once per trace
+        return _toy(params, key)
+
+    args = _args()
+    prog = CachedProgram(jax.jit(counted), "toy", {"v": "ahead"}, tmp_path)
+    prog.trace_ahead(*args)
+    assert len(traces) == 1 and not prog._compiled
+    assert len(list(tmp_path.glob("toy-*.nsiprog"))) == 1
+    prog.trace_ahead(*args)  # traced already: nothing more
+    out = prog(*args)
+    assert len(traces) == 1 and prog.last_source == "exported"
+    assert _leaves_equal(out, TOY(*args))
+    other = CachedProgram(jax.jit(counted), "toy", {"v": "ahead"}, tmp_path)
+    other.trace_ahead(*args)  # its entry is in the folder: loaded by the call, not traced
+    assert len(traces) == 1 and not other._traced
+    assert _leaves_equal(other(*args), out) and other.last_source == "loaded"
+    none = CachedProgram(jax.jit(counted), "toy", {"v": "ahead"}, None)
+    none.trace_ahead(*args)
+    assert len(traces) == 1
+
+
 def test_a_program_is_freed_with_its_last_reference(tmp_path):
     """A CachedProgram that ran (loaded, or traced and written) holds no reference cycle: its
     compiled executable goes as soon as its last user drops it, not at the garbage collector's

@@ -293,22 +293,39 @@ def test_first_step_computed_during_the_start_evaluation_equals_the_inline_step(
     tuner, theta0, monkeypatch
 ):
     """Step 1's gradient runs on a background thread while the start gains are evaluated (the
-    gradient and episode programs compile at once); the θ after step 1 is bit-identical to
-    the update computed in line from tuner.gradient(θ0, 0), and a resumed run (step > 0)
-    computes its gradients in line."""
+    gradient and episode programs compile at once), its program traced on the calling thread
+    before either starts (two traces would share the interpreter lock); the θ after step 1
+    is bit-identical to the update computed in line from tuner.gradient(θ0, 0), and a resumed
+    run (step > 0) computes its gradients in line."""
+    import threading
+
+    from nsi_jax.runtime.program_cache import CachedProgram
     from tuning import tuner as tuner_module
 
-    started = []
+    started, events = [], []
 
     class Counted(tuner_module._Background):
         def __init__(self, fn, name):
             started.append(name)
+            events.append("background")
             super().__init__(fn, name)
 
+    def trace_ahead(program, *args, _orig=CachedProgram.trace_ahead):
+        events.append(f"trace_ahead {program.name} on {threading.current_thread().name}")
+        return _orig(program, *args)
+
+    def evaluate_start(self, state, _orig=Tuner._evaluate_start):
+        events.append("evaluate")
+        return _orig(self, state)
+
     monkeypatch.setattr(tuner_module, "_Background", Counted)
+    monkeypatch.setattr(CachedProgram, "trace_ahead", trace_ahead)
+    monkeypatch.setattr(Tuner, "_evaluate_start", evaluate_start)
     one = Tuner(tuner.problem, dataclasses.replace(SETTINGS, steps=1, eval_every=1))
     state = one.run(one.initial_state(theta0))
     assert started == ["nsi_jax-first-step"] and state.step == 1
+    main = threading.main_thread().name
+    assert events == [f"trace_ahead grad-panda on {main}", "background", "evaluate"], events
     start = one.initial_state(theta0)
     inline, _ = one._update(start.theta, start.opt_state, one.gradient(start.theta, 0).grad)
     assert all(

@@ -426,8 +426,7 @@ class Tuner:
         try:
             if state.step == 0 and state.best_step < 0:  # evaluate the start point (the "before")
                 if not self.multiprocess and s.steps > 0:  # step 1's gradient meanwhile
-                    theta0 = state.theta
-                    first = _Background(lambda: self.gradient(theta0, 0), "nsi_jax-first-step")
+                    first = self._first_step_in_background(state.theta)
                 state = self._evaluate_start(state)
                 if checkpoint is not None:
                     save_checkpoint(checkpoint, state, fp)
@@ -447,6 +446,18 @@ class Tuner:
                 raise
             raise self._interrupted(state, checkpoint, fp) from None
         return state
+
+    def _first_step_in_background(self, theta0) -> _Background:
+        """Step 1's gradient on a thread of its own, its program traced here first (when it is
+        not in the cache folder yet): the start evaluation then traces its own program while
+        the gradient compiles, instead of sharing the interpreter lock with the gradient's
+        trace, which is the longer path to step 1."""
+        episodes = self.minibatch(0)
+        self.grad_program.trace_ahead(theta0, episodes)
+        valid = self.layout.valid()
+        return _Background(
+            lambda: self.minibatch_gradient(theta0, episodes, valid), "nsi_jax-first-step"
+        )
 
     def _interrupted(self, state: TuneState, checkpoint: Path, fp: dict) -> TuneInterrupted:
         """Ctrl-C: the last finished step's checkpoint, and the error that says so. Before the

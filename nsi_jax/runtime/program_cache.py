@@ -122,6 +122,7 @@ class CachedProgram:
         self.key_parts = json.loads(json.dumps(key_parts, sort_keys=True, default=str))
         self.directory = None if directory is None else Path(directory)
         self._compiled: dict[str, Callable] = {}
+        self._traced: dict[str, dict[str, Any]] = {}  # written by trace_ahead, not compiled yet
         # one load (or trace and write) per input layout even when two threads ask at once (a
         # tuner's first step in the background and another tuner of the same problem)
         self._lock = threading.Lock()
@@ -179,12 +180,35 @@ class CachedProgram:
                 self._compiled[digest] = run
         return run
 
+    def trace_ahead(self, *args) -> None:
+        """Trace and write the program for arguments like ``args`` now, without compiling it,
+        when it has to be traced (no entry in the folder, none traced yet); the next call
+        compiles what this traced. Tracing is Python and holds the interpreter lock, compiling
+        does not: a caller that compiles this program on another thread while it prepares a
+        second program traces this one first, so that the two traces do not share the lock
+        (the tuner's first step: its gradient traced in 20 s alone, 32 s beside the held-out
+        program's trace). Without a folder: nothing (the call traces, as before)."""
+        if self.directory is None:
+            return
+        ingredients = self.ingredients(args)
+        digest = self.digest(ingredients)
+        with self._lock:
+            path = self.path_for(digest)
+            if digest in self._compiled or digest in self._traced or path.exists():
+                return
+            entry = self._export(args)
+            self._write(path, ingredients, entry)
+            self._traced[digest] = entry
+
     def _load_or_export(self, args, ingredients, digest) -> Callable:
         path = self.path_for(digest)
         avals = [_abstract(_to_data(x)) for x in jax.tree.leaves(args)]
-        loaded = self._load(path, ingredients, avals)
+        traced = self._traced.pop(digest, None)
+        loaded = None if traced is not None else self._load(path, ingredients, avals)
         self.last_source = "exported" if loaded is None else "loaded"
-        if loaded is None:
+        if traced is not None:
+            loaded = traced, compile_entry(traced, avals)
+        elif loaded is None:
             entry = self._export(args)
             self._write(path, ingredients, entry)
             loaded = entry, compile_entry(entry, avals)
