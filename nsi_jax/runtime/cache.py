@@ -32,7 +32,8 @@ CACHE_ENV = "NSI_JAX_CACHE_DIR"
 MIN_COMPILE_TIME_S = 0.1
 
 # XLA's own caches that JAX turns on beside its persistent cache (its default: the GPU
-# autotuning cache). None: see :func:`enable`.
+# autotuning cache): "none" of them, so that the cache keys do not depend on the folder's
+# path (see :func:`enable`).
 XLA_EXTRA_CACHES = "none"
 
 _state: dict[str, Path | None] = {"root": None}

@@ -186,8 +186,9 @@ class CachedProgram:
         compiles what this traced. Tracing is Python and holds the interpreter lock, compiling
         does not: a caller that compiles this program on another thread while it prepares a
         second program traces this one first, so that the two traces do not share the lock
-        (the tuner's first step: its gradient traced in 20 s alone, 32 s beside the held-out
-        program's trace). Without a folder: nothing (the call traces, as before)."""
+        (the tuner's first step: its gradient's trace took 32.5 s beside the held-out
+        program's 10.9 s one; traced first, step 1 came 5-9 % sooner in a cold main job).
+        Without a folder: nothing (the call traces, as before)."""
         if self.directory is None:
             return
         ingredients = self.ingredients(args)
