@@ -135,6 +135,14 @@ def vsum(x: jax.Array) -> jax.Array:
     return s
 
 
+def vall(mask: jax.Array) -> jax.Array:
+    """``all(mask)`` of a small boolean vector (k,), written out as k − 1 ``&``."""
+    out = mask[0]
+    for i in range(1, mask.shape[0]):
+        out = out & mask[i]
+    return out
+
+
 def dot(x: jax.Array, y: jax.Array) -> jax.Array:
     """``x · y`` of small vectors (k,), written out as k multiply-adds."""
     s = x[0] * y[0]

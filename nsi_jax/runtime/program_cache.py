@@ -140,6 +140,10 @@ class CachedProgram:
             "environment": environment(),
         }
 
+    def _keyed(self, args: tuple) -> tuple[dict[str, Any], str]:
+        ingredients = self.ingredients(args)
+        return ingredients, self.digest(ingredients)
+
     @staticmethod
     def digest(ingredients: Mapping[str, Any]) -> str:
         text = json.dumps(ingredients, sort_keys=True, default=str)
@@ -171,8 +175,7 @@ class CachedProgram:
                 compiled = self.fn.lower(*args).compile()
                 run = self._compiled[sig] = lambda call_args: compiled(*call_args)
             return run
-        ingredients = self.ingredients(args)
-        digest = self.digest(ingredients)
+        ingredients, digest = self._keyed(args)
         with self._lock:
             run = self._compiled.get(digest)
             if run is None:
@@ -191,8 +194,7 @@ class CachedProgram:
         Without a folder: nothing (the call traces, as before)."""
         if self.directory is None:
             return
-        ingredients = self.ingredients(args)
-        digest = self.digest(ingredients)
+        ingredients, digest = self._keyed(args)
         with self._lock:
             path = self.path_for(digest)
             if digest in self._compiled or digest in self._traced or path.exists():

@@ -311,16 +311,6 @@ def act(
     return Action(cs_new, tau, tau_applied, buf, d_new)
 
 
-def _every(mask: jax.Array) -> jax.Array:
-    """``jnp.all`` of a small boolean vector, written out: under a large ``vmap`` a
-    reduction over a few entries is a kernel of its own in every step, the written-out
-    ``&`` fuses with the step's elementwise code (as :func:`nsi_jax.law.linalg.vsum`)."""
-    out = mask[0]
-    for i in range(1, mask.shape[0]):
-        out = out & mask[i]
-    return out
-
-
 class Accounted(NamedTuple):
     """One step's bookkeeping: whether it went bad, whether it counts, the counted torque
     [Nm] (the last one where it does not count), the accumulators, |e_p| [m] and |e_R| [rad]."""
@@ -352,13 +342,13 @@ def account(
     e_p = t.p_world_ee - target.p_world_ee
     e_r = rotations.rotation_error_axis_angle(t.R_world_ee, target.R_world_ee)
     e_n = null_error(t.J, t.q - ep.q_init)
-    finite = _every(jnp.isfinite(jnp.concatenate([a.d_new.qpos, a.d_new.qvel, a.tau_applied])))
+    finite = la.vall(jnp.isfinite(jnp.concatenate([a.d_new.qpos, a.d_new.qvel, a.tau_applied])))
     # |e_p|, |e_R| in the form metrics.update uses (one computation after CSE)
     ep_norm, er_norm = (jnp.sqrt(la.dot(x, x) + 1e-30) for x in (e_p, e_r))
     now_bad = valid & (~finite | (ep_norm > st.spec.diverge_error_m))
     counted = valid & ~now_bad
     tau_m = jnp.where(counted, a.tau_applied, carry.tau_prev)
-    sat = ~_every(~(jnp.abs(tau_m) >= limits * (1 - 1e-6)))
+    sat = ~la.vall(~(jnp.abs(tau_m) >= limits * (1 - 1e-6)))
     acc = metrics.update(
         carry.acc,
         step,
